@@ -119,7 +119,9 @@ def get_array(
     return a
 
 
-def get_image(buffers: dict[str, np.ndarray], name: str = "image", required: bool = True) -> np.ndarray | None:
+def get_image(
+    buffers: dict[str, np.ndarray], name: str = "image", required: bool = True
+) -> np.ndarray | None:
     """An RGB uint8 HxWx3 image buffer (raw or decoded from PNG/JPEG), non-empty."""
     img = get_array(buffers, name, ("uint8",), (None, None, None), required=required)
     if img is None:

@@ -1,0 +1,12 @@
+"""`python -m scene_server [--bind EP] [--log-level L]`"""
+
+import sys
+
+from protocol.service import run_main
+from protocol.threads import configure_threads
+
+if __name__ == "__main__":
+    configure_threads()
+    from .service import DEFAULT_BIND, build_service
+
+    sys.exit(run_main("scene_server", DEFAULT_BIND, build_service))
