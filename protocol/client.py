@@ -118,7 +118,7 @@ class Client:
         frames = E.encode_request(op, rid, args, buffers)
         timeout = timeout_s if timeout_s is not None else (self.timeout_s or op_timeout(op))
         attempts = (retries if retries is not None else self.retries) if op_idempotent(op) else 1
-        for attempt in range(1, attempts + 1):
+        for _ in range(attempts):
             sock = self._open()
             sock.send_multipart(frames, copy=False)
             deadline = time.monotonic() + timeout
