@@ -180,7 +180,8 @@ def _buffer_frames(buffers: dict[str, Any] | None) -> tuple[list[dict], list[Any
             raise ValueError(f"buffer {name!r}: dtype {a.dtype.name} is not in the allowlist {DTYPES}")
         if a.dtype.byteorder == ">":
             a = a.astype(a.dtype.newbyteorder("<"))
-        a = np.ascontiguousarray(a)
+        if not a.flags.c_contiguous:
+            a = a.copy(order="C")  # (np.ascontiguousarray would turn a 0-d array into 1-d)
         descs.append({"name": name, "dtype": a.dtype.name, "shape": list(a.shape)})
         # memoryview over the array: pyzmq sends it without a copy when copy=False
         frames.append(memoryview(a.reshape(-1).view(np.uint8)) if a.size else b"")

@@ -1,0 +1,105 @@
+"""Service start-up, shutdown, ping/info/echo, and the client's Lazy Pirate behaviour against real processes."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from protocol.client import Client
+from protocol.errors import RemoteError, ServiceTimeout
+from protocol.ops import OPS
+from tests.conftest import REPO
+
+
+@pytest.mark.parametrize("module", ["scene_server", "nn_server"])
+def test_service_prints_ready_line_and_answers_ping_info_echo(module, service_factory):
+    sp = service_factory(module)
+    assert sp.ready["service"] == module and sp.ready["pid"] == sp.proc.pid
+    assert sp.endpoint.startswith("tcp://127.0.0.1:") and not sp.endpoint.endswith(":0")
+    with Client(sp.endpoint) as c:
+        assert c.ping()["pong"] is True
+        info, _ = c.call("info")
+        assert info["service"] == module and info["protocol_versions"] == [1]
+        assert info["uptime_s"] >= 0 and info["version"] == sp.ready["version"]
+        names = {o["name"]: o["idempotent"] for o in info["ops"]}
+        assert {"ping", "info", "echo"} <= set(names)
+        assert all(OPS[n].service in ("*", module) for n in names)
+        a = np.random.default_rng(0).standard_normal((17, 13))
+        result, bufs = c.call("echo", {"note": "x"}, {"a": a})
+        assert np.array_equal(bufs["a"], a)
+        assert result["sha256"]["a"] == hashlib.sha256(a.tobytes()).hexdigest()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_shuts_the_service_down_cleanly(sig, service_factory):
+    sp = service_factory("scene_server")
+    sp.proc.send_signal(sig)
+    assert sp.proc.wait(timeout=10) == 0
+
+
+def test_default_bind_matches_the_contract():
+    out = subprocess.run(
+        [sys.executable, "-m", "scene_server", "--help"], cwd=REPO, capture_output=True, text=True, timeout=60
+    ).stdout
+    assert "tcp://127.0.0.1:5555" in out
+    out = subprocess.run(
+        [sys.executable, "-m", "nn_server", "--help"], cwd=REPO, capture_output=True, text=True, timeout=60
+    ).stdout
+    assert "tcp://127.0.0.1:5556" in out
+
+
+def test_unknown_op_is_an_error_and_the_service_keeps_serving(scene_service):
+    with Client(scene_service) as c:
+        with pytest.raises(RemoteError) as e:
+            c.call("train_frame")  # an nn op, not served here
+        assert e.value.code == "unknown_op" and e.value.field == "op"
+        assert c.ping()["pong"]
+
+
+def test_kill_9_mid_request_times_out_within_deadline_then_recovers(service_factory):
+    sp = service_factory("scene_server")
+    port = sp.endpoint.rsplit(":", 1)[1]
+    c = Client(sp.endpoint, retries=2)
+    assert c.ping()["pong"]
+    os.kill(sp.proc.pid, signal.SIGSTOP)  # the request below is then surely in flight when the kill lands
+    t0 = time.monotonic()
+    with pytest.raises(ServiceTimeout):
+        # echo is idempotent: 2 attempts of 0.5 s each
+        c.call("echo", {}, {"a": np.zeros(3)}, timeout_s=0.5)
+        # (unreached) the kill happens while the client waits
+    elapsed = time.monotonic() - t0
+    sp.kill(signal.SIGKILL)
+    assert elapsed < 2 * 0.5 + 0.5, f"took {elapsed:.2f} s"
+    sp2 = service_factory("scene_server", bind=f"tcp://127.0.0.1:{port}")
+    assert sp2.endpoint == sp.endpoint
+    assert c.call("echo", {}, {"a": np.ones(3)})[1]["a"].tolist() == [1.0, 1.0, 1.0]
+    c.close()
+
+
+def test_non_idempotent_ops_are_not_resent(service_factory):
+    sp = service_factory("scene_server")
+    c = Client(sp.endpoint, retries=3)
+    os.kill(sp.proc.pid, signal.SIGSTOP)
+    t0 = time.monotonic()
+    with pytest.raises(ServiceTimeout) as e:
+        c.request("not-an-op", timeout_s=0.3)  # unknown to the op table, so treated as non-idempotent
+    assert time.monotonic() - t0 < 0.3 + 0.4 and "1 attempt" in str(e.value)
+    os.kill(sp.proc.pid, signal.SIGCONT)
+    c.close()
+
+
+def test_repeated_id_is_answered_from_memory(scene_service):
+    with Client(scene_service) as c:
+        first = c.request("info", id="same-id-1")
+        time.sleep(0.05)
+        again = c.request("info", id="same-id-1")
+        assert again.result["uptime_s"] == first.result["uptime_s"]  # the op did not run again
+        fresh = c.request("info")
+        assert fresh.result["uptime_s"] > first.result["uptime_s"]
