@@ -19,7 +19,6 @@ import zmq
 from protocol import envelope as E
 from protocol.errors import ERROR_CODES, OpError
 
-
 _ids = itertools.count()
 
 
