@@ -1,0 +1,76 @@
+"""docker-compose.yml agrees with the code (no Docker engine runs here, so the file is checked, not run)."""
+
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests.conftest import REPO, start_service
+
+COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
+SERVICES = {"scene": "scene_server", "nn": "nn_server"}
+
+
+def _port(endpoint: str) -> int:
+    return int(endpoint.rsplit(":", 1)[1])
+
+
+@pytest.mark.parametrize("name,module", SERVICES.items())
+def test_service_command_port_and_healthcheck_match_the_code(name, module):
+    svc = COMPOSE["services"][name]
+    assert svc["build"] == "." and (REPO / "Dockerfile").exists()
+    cmd = svc["command"]
+    assert cmd[:3] == ["python", "-m", module]
+    bind = cmd[cmd.index("--bind") + 1]
+    default = importlib.import_module(f"{module}.service").DEFAULT_BIND
+    assert _port(bind) == _port(default)
+    host, container = svc["ports"][0].split(":")
+    assert int(host) == int(container) == _port(default)
+    check = svc["healthcheck"]["test"]
+    assert check[:4] == ["CMD", "python", "-m", "clients.healthcheck"]
+    assert _port(check[4]) == _port(default)
+
+
+@pytest.mark.parametrize("name,module", SERVICES.items())
+def test_compose_command_starts_the_service_and_its_healthcheck_passes(name, module):
+    cmd = COMPOSE["services"][name]["command"]
+    args = cmd[3:]
+    args[args.index("--bind") + 1] = "tcp://127.0.0.1:0"  # loopback here instead of the container's 0.0.0.0
+    sp = start_service(module, bind=args[args.index("--bind") + 1])
+    try:
+        out = subprocess.run(
+            [sys.executable, "-m", "clients.healthcheck", sp.endpoint],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert out.returncode == 0, out.stderr
+    finally:
+        sp.kill()
+
+
+def test_environment_variables_are_ones_the_code_reads():
+    code = "\n".join(
+        p.read_text()
+        for d in ("protocol", "scene_server", "nn_server", "clients")
+        for p in (REPO / d).rglob("*.py")
+    )
+    for svc in COMPOSE["services"].values():
+        for key in svc.get("environment", {}):
+            assert f'"{key}"' in code or f"'{key}'" in code, f"{key} is read nowhere in the code"
+
+
+def test_annotate_service_uses_the_cli_and_the_web_form_port():
+    svc = COMPOSE["services"]["annotate"]
+    cmd = svc["command"]
+    assert cmd[:2] == ["keyloc", "annotate"]
+    assert svc["ports"] == ["8765:8765"] and cmd[cmd.index("--port") + 1] == "8765"
+    from clients.cli import build_parser
+
+    ns = build_parser().parse_args(cmd[1:])
+    assert ns.port == 8765 and ns.scene == "tcp://scene:5555" and Path(ns.mesh).name == "model.ply"
