@@ -152,7 +152,10 @@ def sample_covariance(samples_uv: np.ndarray) -> np.ndarray:
     y = np.asarray(samples_uv, dtype=np.float64)
     if y.ndim != 2 or y.shape[1] != 2 or y.shape[0] < 1:
         raise ValueError(f"samples must be [t, 2] with t >= 1, got shape {y.shape}")
-    d = y - y.mean(axis=0)
+    # Shift by the first sample before centring: identical samples then give exactly 0 (y - mean(y) alone can
+    # leave rounding residue of order eps * |y|), and the shift removes cancellation at large pixel coordinates.
+    z = y - y[0]
+    d = z - z.mean(axis=0)
     return d.T @ d / y.shape[0]
 
 
