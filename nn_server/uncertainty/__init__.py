@@ -1,0 +1,15 @@
+"""Part 2 of the NN service: MC-dropout prediction with calibrated keypoint covariances (PK-ROKED section IV).
+
+- covariance: the four covariance methods and the crop/resize -> image transform (plain numpy);
+- mc_dropout: shared-trunk MC dropout (prefix once, suffix t times) and the naive reference;
+- hetero: the heteroscedastic log-variance head's Gaussian NLL loss;
+- calibration: one covariance scale per method, fitted on a held-out split;
+- predict: predict_keypoints, the numerical core of the predict op.
+"""
+
+from .calibration import Calibration, fit_calibration
+from .covariance import METHODS, to_image_frame
+from .hetero import hetero_loss
+from .predict import predict_keypoints
+
+__all__ = ["METHODS", "Calibration", "fit_calibration", "hetero_loss", "predict_keypoints", "to_image_frame"]

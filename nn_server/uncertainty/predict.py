@@ -1,0 +1,223 @@
+"""MC-dropout keypoint prediction with covariances (the ``predict`` op's numerical core).
+
+For t passes with dropout active and batch-norm frozen (nn_server.uncertainty.mc_dropout), each pass's final
+heatmaps are decoded (nn_server.heatmaps.decode, DARK) to input pixels. Per keypoint:
+- uv: the mean over the t decoded locations (PK-ROKED Eq. 1);
+- cov: 2x2 in px**2 by the selected method (nn_server.uncertainty.covariance), times the method's calibration
+  scale, then carried to the image frame by covariance.to_image_frame when the network saw a crop/resize;
+- score: the peak of the belief map B (mean of the t heatmaps, clipped at 0); visible_pred: score >= threshold.
+t = 1 is one deterministic pass (dropout off).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from nn_server import heatmaps as hm
+
+from . import covariance as C
+from .calibration import Calibration
+from .hetero import sample_at
+from .mc_dropout import deterministic_forward, mc_forward, mc_modules
+
+DEFAULT_T = 20
+DEFAULT_VISIBLE_THRESHOLD = 0.3
+
+
+@dataclass
+class PassArrays:
+    """What the t passes produced for one image, in the network input frame (input px unless noted)."""
+
+    samples_uv: np.ndarray  # [t, K, 2] decoded locations, px
+    belief: np.ndarray  # [K, h, w] float32, mean of the t heatmaps clipped at 0
+    sigma2: np.ndarray | None  # [t, K] exp(logvar) read at each pass's decoded location, px**2
+    stride: int
+    input_hw: tuple[int, int]
+
+    @property
+    def uv(self) -> np.ndarray:
+        return self.samples_uv.mean(axis=0)
+
+    @property
+    def score(self) -> np.ndarray:
+        return self.belief.reshape(self.belief.shape[0], -1).max(axis=1).astype(np.float64)
+
+
+def _spec(heatmap_cfg: hm.HeatmapSpec | dict) -> hm.HeatmapSpec:
+    if isinstance(heatmap_cfg, hm.HeatmapSpec):
+        return heatmap_cfg
+    return hm.HeatmapSpec.from_dict(dict(heatmap_cfg))
+
+
+def as_input_tensor(image: np.ndarray | torch.Tensor, model: nn.Module) -> torch.Tensor:
+    """[1, C, H, W] float32 on the model's device. A tensor passes through (3-D gets a batch dim); a uint8 HxWxC
+    numpy image becomes C x H x W scaled to [0, 1] (callers with other normalisation pass a tensor)."""
+    dev = next(model.parameters()).device
+    if isinstance(image, torch.Tensor):
+        x = image if image.dim() == 4 else image[None]
+        if x.dim() != 4 or x.shape[0] != 1:
+            raise ValueError(f"image tensor must be [1, C, H, W] or [C, H, W], got {tuple(image.shape)}")
+        return x.to(device=dev, dtype=torch.float32)
+    a = np.asarray(image)
+    if a.ndim != 3 or a.dtype != np.uint8:
+        raise ValueError(f"numpy image must be uint8 HxWxC, got {a.dtype} {a.shape}")
+    return torch.from_numpy(a).permute(2, 0, 1)[None].to(device=dev, dtype=torch.float32) / 255.0
+
+
+def run_passes(
+    model: nn.Module,
+    x: torch.Tensor,
+    spec: hm.HeatmapSpec,
+    t: int = DEFAULT_T,
+    seed: int = 0,
+    chunk: int = 1,
+    bf16: bool = False,
+) -> PassArrays:
+    """t MC passes (t = 1: deterministic) on x [1, C, H, W], decoded to PassArrays."""
+    out = (
+        deterministic_forward(model, x, bf16=bf16)
+        if t == 1
+        else mc_forward(model, x, t, seed, chunk, bf16=bf16)
+    )
+    heat = out.heatmaps[:, 0]  # [t, K, h, w]
+    samples, _ = hm.decode(heat, spec.stride, spec.decoder)
+    belief = heat.clamp_min(0.0).mean(0).cpu().numpy().astype(np.float32)
+    sigma2 = None
+    if out.logvar is not None:
+        cells = torch.from_numpy(hm.image_to_heatmap(samples, spec.stride)).to(out.logvar)
+        sigma2 = torch.exp(sample_at(out.logvar[:, 0], cells)).double().cpu().numpy()
+    return PassArrays(samples, belief, sigma2, spec.stride, (int(x.shape[-2]), int(x.shape[-1])))
+
+
+def raw_covariances(arrays: PassArrays, method: str, obs_var_px2: float | None = None) -> np.ndarray:
+    """Uncalibrated covariances [K, 2, 2] (input px**2, network input frame) by ``method``.
+
+    A keypoint with an all-zero belief map (no evidence) gets the variance of a location uniform over the input,
+    diag(W**2/12, H**2/12).
+    """
+    if method not in C.METHODS:
+        raise ValueError(f"method must be one of {C.METHODS}, got {method!r}")
+    k = arrays.samples_uv.shape[1]
+    h_in, w_in = arrays.input_hw
+    uninformative = np.diag([w_in**2 / 12.0, h_in**2 / 12.0])
+    covs = np.empty((k, 2, 2))
+    uv_cells = hm.image_to_heatmap(arrays.uv, arrays.stride)
+    for j in range(k):
+        if method == "moments":
+            c = C.moments(arrays.belief[j], uv_cells[j], arrays.stride)
+        elif method == "moments_paper":
+            c = C.moments_paper(arrays.belief[j], uv_cells[j], arrays.stride)
+        elif method == "explicit":
+            if obs_var_px2 is None:
+                raise ValueError(
+                    "method 'explicit' needs obs_var_px2 (tau_obs^-1) from the checkpoint's calibration"
+                )
+            c = C.explicit(arrays.samples_uv[:, j], obs_var_px2)
+        else:
+            if arrays.sigma2 is None:
+                raise ValueError("method 'heteroscedastic' needs a model with logvar_head=True")
+            c = C.heteroscedastic(arrays.samples_uv[:, j], arrays.sigma2[:, j])
+        covs[j] = uninformative if c is None else c
+    return covs
+
+
+def predict_keypoints(
+    model: nn.Module,
+    image: np.ndarray | torch.Tensor,
+    heatmap_cfg: hm.HeatmapSpec | dict,
+    t: int = DEFAULT_T,
+    method: str = "moments",
+    calibration: Calibration | dict | None = None,
+    generator_seed: int = 0,
+    return_samples: bool = False,
+    return_belief: bool = False,
+    names: Sequence[str] | None = None,
+    crop_scale: float | Sequence[float] = 1.0,
+    crop_offset: Sequence[float] = (0.0, 0.0),
+    apply_calibration: bool = True,
+    visible_threshold: float = DEFAULT_VISIBLE_THRESHOLD,
+    chunk: int = 1,
+    bf16: bool = False,
+    preprocess: Callable[[np.ndarray], torch.Tensor] | None = None,
+) -> dict:
+    """Keypoints with covariances for one image.
+
+    image: the network input, a [1, C, H, W] / [C, H, W] tensor (prior channels included for PK models) or a uint8
+        HxWx3 array (scaled to [0, 1] unless ``preprocess`` is given).
+    crop_scale / crop_offset: how the input was cut from the caller's image (covariance.to_image_frame); the
+        defaults mean the input is the image.
+    calibration: the checkpoint's ``calibration`` dict (or a Calibration); its scale for ``method`` multiplies the
+        covariances when apply_calibration (the default). Without one the covariances are reported uncalibrated.
+
+    Returns {"keypoints": [{"name", "uv", "cov", "score", "visible_pred"}], "covariance": {"method", "calibrated",
+    "scale", "tau", "t", "p", "seed"}, "timing_ms": {"nn", "cov"}} plus "samples" (float64 [t, K, 2], image px)
+    and "belief" (float32 [K, h, w]) as numpy arrays when asked for.
+    """
+    if method not in C.METHODS:
+        raise ValueError(f"method must be one of {C.METHODS}, got {method!r}")
+    if t < 1:
+        raise ValueError(f"t must be >= 1, got {t}")
+    spec = _spec(heatmap_cfg)
+    cal = Calibration.from_dict(calibration) if isinstance(calibration, dict) else calibration
+    x = preprocess(image) if (preprocess is not None and isinstance(image, np.ndarray)) else None
+    x = as_input_tensor(image if x is None else x, model)
+
+    t0 = time.perf_counter()
+    arrays = run_passes(model, x, spec, t, generator_seed, chunk, bf16)
+    t1 = time.perf_counter()
+    obs_var = cal.obs_var_px2 if cal is not None else None
+    covs = raw_covariances(arrays, method, obs_var)
+    scale = 1.0
+    calibrated = False
+    if apply_calibration and cal is not None and method in cal.scales:
+        scale = float(cal.scales[method])
+        calibrated = True
+    covs = covs * scale
+    uv_img, cov_img = C.to_image_frame(arrays.uv, covs, crop_scale, crop_offset)
+    t2 = time.perf_counter()
+
+    k = uv_img.shape[0]
+    if names is not None and len(names) != k:
+        raise ValueError(f"names has {len(names)} entries for {k} keypoints")
+    score = arrays.score
+    kps = []
+    for j in range(k):
+        kps.append(
+            {
+                "name": names[j] if names is not None else f"kp{j:02d}",
+                "uv": [float(uv_img[j, 0]), float(uv_img[j, 1])],
+                "cov": cov_img[j].tolist(),
+                "score": float(score[j]),
+                "visible_pred": bool(score[j] >= visible_threshold),
+            }
+        )
+    mods = mc_modules(model)
+    result: dict = {
+        "keypoints": kps,
+        "covariance": {
+            "method": method,
+            "calibrated": calibrated,
+            "scale": scale,
+            "tau": C.DEFAULT_TAU
+            if method == "moments"
+            else (C.PAPER_TAU if method == "moments_paper" else None),
+            "t": int(t),
+            "p": float(mods[0].p) if (mods and t > 1) else 0.0,
+            "seed": int(generator_seed),
+            "units": "px^2, image frame",
+        },
+        "timing_ms": {"nn": 1e3 * (t1 - t0), "cov": 1e3 * (t2 - t1)},
+    }
+    if return_samples:
+        result["samples"] = C.to_image_frame(
+            arrays.samples_uv, np.zeros((t, k, 2, 2)), crop_scale, crop_offset
+        )[0]
+    if return_belief:
+        result["belief"] = arrays.belief
+    return result
