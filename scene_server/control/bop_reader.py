@@ -264,3 +264,37 @@ def bbox_of_points(uv: np.ndarray) -> list[float]:
     """[x, y, w, h] of a point set, with w = max - min as in bop_toolkit's calc_2d_bbox."""
     lo, hi = uv.min(axis=0), uv.max(axis=0)
     return [float(lo[0]), float(lo[1]), float(hi[0] - lo[0]), float(hi[1] - lo[1])]
+
+
+def render_visibility(
+    frame: Frame,
+    meshes: dict[int, object],
+    keypoints: dict[int, np.ndarray],
+    renderer,
+) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Keypoint (uv, z, vis) per gt_id for a real frame without depth, from renders of the annotated objects.
+
+    `meshes` maps obj_id to a trimesh in metres (the dataset's models), `keypoints` obj_id to (K, 3) metres in
+    the model frame; instances whose obj_id lacks either are rendered if they have a mesh (they still
+    occlude) and get no entry. Codes: 0 outside, 1 occluded by another annotated object, 2 self-occluded,
+    4 unknown (where a render would say 3: an unannotated object may still hide the point).
+    """
+    from scene_server.render import SceneObject
+
+    from .groundtruth import keypoint_ground_truth
+
+    insts = [i for i in frame.instances if i.obj_id in meshes]
+    objects = [SceneObject(mesh=meshes[i.obj_id], R=i.R, t=i.t, obj_id=i.obj_id) for i in insts]
+    if not objects:
+        return {}
+    res = renderer.render(objects, frame.K, rgb=False)
+    out = {}
+    for k, inst in enumerate(insts):
+        if inst.obj_id not in keypoints:
+            continue
+        uv, z, vis = keypoint_ground_truth(
+            keypoints[inst.obj_id], inst.R, inst.t, frame.K, objects, res.instance, k
+        )
+        vis = np.where(vis == VIS_VISIBLE, VIS_UNKNOWN, vis)
+        out[inst.gt_id] = (uv, z, vis)
+    return out

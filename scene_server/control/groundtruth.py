@@ -11,7 +11,7 @@ asked, only changes the RGB):
 - bbox_visib / px_count_visib from mask_visib; px_count_valid = silhouette pixels with depth (all of them, in a
   render); visib_fract = px_count_visib / px_count_all; boxes are [x, y, w, h] with w = max - min (bop_toolkit's
   calc_2d_bbox), and [-1, -1, -1, -1] when nothing of the object is visible (bop_toolkit does the same);
-- keypoints: uv, camera z and visibility codes from the Generate flow's projection with its depth test.
+- keypoints: uv, camera z and exact visibility codes by ray casting (see keypoint_ground_truth).
 """
 
 from __future__ import annotations
@@ -60,6 +60,7 @@ class FrameGT:
     K: np.ndarray
     instances: list[InstanceGT]
     params: FrameParams
+    face_id: np.ndarray | None = None  # int32 HxW face index in the hit object's mesh (want_face_id only)
 
 
 def bbox_from_mask(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> list[int]:
@@ -129,25 +130,65 @@ def extra_mesh(extra) -> trimesh.Trimesh:
 # the frame
 
 
-def keypoint_ground_truth(xyz, R, t, K, depth_scene, instance, depth_alone, obj_index):
-    """(uv, z, vis) of the keypoints; see the module docstring. TEMPORARY until generate/project.py lands."""
-    from scene_server.camera import project
+KEYPOINT_EPS_M = 1e-5
 
+
+def keypoint_ground_truth(
+    xyz: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    K: np.ndarray,
+    objects: list,
+    instance: np.ndarray,
+    target_index: int = 0,
+    eps: float = KEYPOINT_EPS_M,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(uv (K, 2), z (K,), vis (K,)) of keypoints xyz (model frame) of objects[target_index] posed at (R, t).
+
+    Visibility is exact, not a depth-buffer comparison: the ray from the camera centre to each keypoint is cast
+    (embree, then the exact float64 face-plane hit; scene_server.generate.raycast) against every object in its
+    model frame. With d the keypoint's distance from the camera centre:
+    - 0: behind the camera or outside the image ([-0.5, W - 0.5) x [-0.5, H - 0.5));
+    - 2: the target itself is hit before d - eps (self-occluded);
+    - 1: another object is hit before d - eps;
+    - otherwise the nearest pixel decides, so that the codes agree with the masks: 3 if it shows the target
+      (the visible mask), 1 if it shows another object, 2 if it shows the background (the keypoint lies within
+      half a pixel of the target's silhouette, and the pixel centre's ray misses the target).
+    eps (1e-5 m) absorbs keypoints stored slightly off the surface (keypoint files round xyz to 1e-9 m).
+    Depth and masks elsewhere come from the render; a keypoint coded 3 is the first surface on its ray, so its
+    z matches the depth image interpolated at (u, v) (tested to 1e-5 m).
+    """
+    from scene_server.camera import project
+    from scene_server.generate.raycast import cast_rays
+
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     uv, z = project(xyz, K, R, t)
-    H, W = depth_scene.shape
-    vis = np.zeros(len(z), dtype=np.int64)
+    H, W = instance.shape
     inside = (z > 0) & inside_image(uv, W, H)
-    iu = np.floor(np.where(inside, uv[:, 0], 0) + 0.5).astype(int)
-    iv = np.floor(np.where(inside, uv[:, 1], 0) + 0.5).astype(int)
-    tol = 2e-3
-    for k in np.nonzero(inside)[0]:
-        alone = depth_alone[iv[k], iu[k]]
-        if alone <= 0 or alone < z[k] - tol:
-            vis[k] = 2
-        elif instance[iv[k], iu[k]] != obj_index:
-            vis[k] = 1
-        else:
-            vis[k] = 3
+    vis = np.zeros(len(z), dtype=np.int64)
+    idx = np.nonzero(inside)[0]
+    if len(idx):
+        X = xyz[idx] @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
+        dist = np.linalg.norm(X, axis=1)
+        dirs = X / dist[:, None]
+        s_self = np.full(len(idx), np.inf)
+        s_other = np.full(len(idx), np.inf)
+        for j, o in enumerate(objects):
+            Rj = np.asarray(o.R, np.float64)
+            tj = np.asarray(o.t, np.float64).reshape(3)
+            res = cast_rays(o.mesh, (-Rj.T @ tj)[None, :], dirs @ Rj)
+            s = np.where(res.hit, res.z, np.inf)
+            if j == target_index:
+                s_self = s
+            else:
+                s_other = np.minimum(s_other, s)
+        iu = np.floor(uv[idx, 0] + 0.5).astype(int)
+        iv = np.floor(uv[idx, 1] + 0.5).astype(int)
+        pix = instance[iv, iu]
+        code = np.where(pix == target_index + 1, 3, np.where(pix > 0, 1, 2))
+        code = np.where(s_other < dist - eps, 1, code)
+        code = np.where(s_self < dist - eps, 2, code)
+        vis[idx] = code
     uv = np.where(np.isfinite(uv), uv, 0.0)
     return uv, z, vis
 
@@ -162,6 +203,7 @@ def render_frame(
     background_dir: str | None = None,
     antialias: bool = False,
     shadows: bool = False,
+    want_face_id: bool = False,
 ) -> FrameGT:
     """Render `params` with `renderer` (a scene_server.render.Renderer of params' image size) and compute
     the ground truth of the target (`target_mesh` at params.R, params.t, with keypoints_xyz in its frame)."""
@@ -193,6 +235,7 @@ def render_frame(
         rgb=True,
         antialias=antialias,
         shadows=shadows,
+        want_face_id=want_face_id,
         width=W,
         height=H,
     )
@@ -222,7 +265,7 @@ def render_frame(
     bbox_visib = bbox_from_mask(mask_visib)
     visib_fract = px_count_visib / px_count_all if px_count_all > 0 else 0.0
 
-    uv, z, vis = keypoint_ground_truth(keypoints_xyz, R, t, K, res.depth, res.instance, depth_alone, 1)
+    uv, z, vis = keypoint_ground_truth(keypoints_xyz, R, t, K, objects, res.instance, 0)
     Rp, tp = params.prior_pose()
     from scene_server.camera import project
 
@@ -257,6 +300,7 @@ def render_frame(
         K=K,
         instances=[inst],
         params=params,
+        face_id=res.face_id,
     )
 
 
