@@ -124,9 +124,14 @@ class Client:
             deadline = time.monotonic() + timeout
             while True:
                 left = deadline - time.monotonic()
-                if left <= 0 or not sock.poll(int(left * 1000) + 1, zmq.POLLIN):
+                if left <= 0:
                     break
-                reply_frames = sock.recv_multipart(copy=False)
+                # a receive timeout rather than poll(): one call fewer per round trip on the hot path
+                sock.setsockopt(zmq.RCVTIMEO, int(left * 1000) + 1)
+                try:
+                    reply_frames = sock.recv_multipart(copy=False)
+                except zmq.Again:
+                    break
                 try:
                     msg = E.decode_reply(reply_frames)
                 except OpError as e:

@@ -39,6 +39,10 @@ MAX_NAME_CHARS = 64
 
 DTYPES = ("uint8", "uint16", "int32", "int64", "float32", "float64", "bool")
 ENCODINGS = ("png", "jpeg")
+# Looked up once: numpy's dtype.name is a Python-level property, slow on a hot path.
+_WIRE_DTYPE = {n: np.dtype(n).newbyteorder("<") for n in DTYPES}
+_ITEMSIZE = {n: np.dtype(n).itemsize for n in DTYPES}
+_NAME_OF = {np.dtype(n).newbyteorder(o): n for n in DTYPES for o in "<>=|"}
 RESERVED_KEYS = frozenset({"v", "op", "id", "args", "buffers", "ok", "result", "error"})
 REQUEST_KEYS = frozenset({"v", "op", "id", "args", "buffers"})
 REPLY_KEYS = frozenset({"v", "op", "id", "ok", "result", "error", "buffers"})
@@ -105,8 +109,8 @@ class Message:
 
     header: dict
     buffers: dict[str, np.ndarray] = field(default_factory=dict)
-    # The raw frames and their descriptors as received (echo returns them unchanged).
-    raw: list[tuple[dict, memoryview]] = field(default_factory=list)
+    # The buffer frames as received (zmq.Frame or bytes) with their descriptors; echo returns them unchanged.
+    raw: list[tuple[dict, Any]] = field(default_factory=list)
 
     @property
     def op(self) -> str:
@@ -176,13 +180,14 @@ def _buffer_frames(buffers: dict[str, Any] | None) -> tuple[list[dict], list[Any
             frames.append(value[1])
             continue
         a = np.asarray(value)
-        if a.dtype.name not in DTYPES:
-            raise ValueError(f"buffer {name!r}: dtype {a.dtype.name} is not in the allowlist {DTYPES}")
+        dname = _NAME_OF.get(a.dtype)
+        if dname is None:
+            raise ValueError(f"buffer {name!r}: dtype {a.dtype} is not in the allowlist {DTYPES}")
         if a.dtype.byteorder == ">":
-            a = a.astype(a.dtype.newbyteorder("<"))
+            a = a.astype(_WIRE_DTYPE[dname])
         if not a.flags.c_contiguous:
             a = a.copy(order="C")  # (np.ascontiguousarray would turn a 0-d array into 1-d)
-        descs.append({"name": name, "dtype": a.dtype.name, "shape": list(a.shape)})
+        descs.append({"name": name, "dtype": dname, "shape": list(a.shape)})
         # memoryview over the array: pyzmq sends it without a copy when copy=False
         frames.append(memoryview(a.reshape(-1).view(np.uint8)) if a.size else b"")
     return descs, frames
@@ -376,7 +381,7 @@ def _declared_sizes(descs: list, nframes: int) -> list[tuple[str, str, tuple[int
                 f"buffer {name!r} declares {elements} elements; the limit is {MAX_ELEMENTS}",
                 f"buffers[{i}].shape",
             )
-        nbytes = elements * np.dtype(dtype).itemsize
+        nbytes = elements * _ITEMSIZE[dtype]
         if nbytes > MAX_BUFFER_BYTES:
             raise _reject(
                 "too_large",
@@ -470,12 +475,14 @@ def _decode_image(name: str, i: int, data: memoryview, encoding: str, shape: tup
     return np.ascontiguousarray(img)
 
 
-def _decode_buffers(descs: list, frames: Sequence[memoryview]) -> tuple[dict, list]:
+def _decode_buffers(descs: list, frames: Sequence[memoryview], originals: Sequence[Any]) -> tuple[dict, list]:
     sized = _declared_sizes(descs, len(frames))
     buffers: dict[str, np.ndarray] = {}
-    raw: list[tuple[dict, memoryview]] = []
+    raw: list[tuple[dict, Any]] = []
     for i, ((name, dtype, shape, encoding, nbytes), data) in enumerate(zip(sized, frames)):
-        raw.append((descs[i], data))
+        # Keep the original frame object: a zmq.Frame re-sent as itself costs a reference count, whereas a
+        # memoryview sent zero-copy goes through pyzmq's garbage-collector thread (measured: half the echo rate).
+        raw.append((descs[i], originals[i]))
         if encoding is not None:
             buffers[name] = _decode_image(name, i, data, encoding, shape)
             continue
@@ -495,7 +502,7 @@ def _decode_buffers(descs: list, frames: Sequence[memoryview]) -> tuple[dict, li
                     f"buffer {name!r}: bool bytes must be 0 or 1",
                     f"buffers[{i}]",
                 )
-        buffers[name] = np.frombuffer(data, np.dtype(dtype).newbyteorder("<")).reshape(shape)
+        buffers[name] = np.frombuffer(data, _WIRE_DTYPE[dtype]).reshape(shape)
     return buffers, raw
 
 
@@ -519,7 +526,7 @@ def decode_request(frames: Sequence[Any]) -> Message:
     descs = header.setdefault("buffers", [])
     if not isinstance(descs, list):
         raise _reject("bad_request", DecodeBranch.BUFFERS_NOT_LIST, "buffers must be a list", "buffers")
-    buffers, raw = _decode_buffers(descs, views[1:])
+    buffers, raw = _decode_buffers(descs, views[1:], frames[1:])
     return Message(header=header, buffers=buffers, raw=raw)
 
 
@@ -547,7 +554,7 @@ def decode_reply(frames: Sequence[Any]) -> Message:
     descs = header.setdefault("buffers", [])
     if not isinstance(descs, list):
         raise _reject("bad_request", DecodeBranch.BUFFERS_NOT_LIST, "buffers must be a list", "buffers")
-    buffers, raw = _decode_buffers(descs, views[1:])
+    buffers, raw = _decode_buffers(descs, views[1:], frames[1:])
     return Message(header=header, buffers=buffers, raw=raw)
 
 

@@ -120,7 +120,11 @@ class Service:
         """Run one op to a list of reply frames. Never raises."""
         try:
             if op.name == "echo":
-                result = {"sha256": {d["name"]: E.sha256_hex(data) for d, data in msg.raw}, "args": msg.args}
+                hashes = (
+                    msg.args.get("hash", True) is not False
+                )  # "hash": false skips it (bench/transport.py)
+                digests = {d["name"]: E.sha256_hex(E._frame_view(f)) for d, f in msg.raw} if hashes else {}
+                result = {"sha256": digests, "args": msg.args}
                 bufs = {d["name"]: (d, data) for d, data in msg.raw}
                 return E.encode_reply(op.name, msg.id, result, bufs)
             result, bufs = op.handler(msg.args, msg.buffers)
@@ -134,8 +138,8 @@ class Service:
             return E.encode_error(op.name, msg.id, OpError("internal", f"{type(e).__name__}: {e}"))
 
     def handle(self, frames: list) -> tuple[Message | None, list | None]:
-        """Decode and run a short op at once; returns (message, reply frames), or (message, None) for long ops
-        that the caller must queue. Used by the socket loop; pure apart from the handler's own effects."""
+        """Decode, and run a short op at once: (message, reply frames). For a long op the reply is None and the
+        caller queues it. A message that does not decode gives (None, error reply)."""
         try:
             msg = E.decode_request(frames)
         except OpError as e:
@@ -146,14 +150,17 @@ class Service:
             except (OpError, IndexError):
                 pass
             return None, E.encode_error(header_op, header_id, e)
+        return msg, self._dispatch(msg)
+
+    def _dispatch(self, msg: Message) -> list | None:
         op = self.ops.get(msg.op)
         if op is None:
             self.stats["errors"] += 1
             err = OpError("unknown_op", f"{self.name} has no op {msg.op!r}; see `info` for its ops", "op")
-            return msg, E.encode_error(msg.op, msg.id, err)
+            return E.encode_error(msg.op, msg.id, err)
         if op.long:
-            return msg, None
-        return msg, self._run_handler(op, msg)
+            return None
+        return self._run_handler(op, msg)
 
     # -------------------------------------------------------------------------------- socket loop
 
@@ -248,30 +255,27 @@ class Service:
         if len(frames) < 2:
             return  # nothing beyond a routing id: no reply is possible
         envelope, body = self._split_envelope(frames)
-        # A resent id is answered from memory (or joins the running original) before anything runs again.
-        rid = self._peek_id(body)
-        if rid is not None:
-            if rid in self._replies:
-                self.stats["resent"] += 1
-                self._send(envelope, self._replies[rid])
-                return
-            if rid in self._inflight:
-                self.stats["resent"] += 1
-                self._inflight[rid].append(envelope)
-                return
-        msg, reply = self.handle(body)
+        msg, reply = self.handle_or_remember(body)
+        if msg is None or reply is not None:
+            if reply is not None:
+                self._send(envelope, reply)
+            return
+        if msg.id in self._inflight:  # a resend of the long op still running: answer both when it is done
+            self.stats["resent"] += 1
+            self._inflight[msg.id].append(envelope)
+            return
+        reply = self._dispatch(msg)
         if reply is not None:
-            if msg is not None and not self._is_busy_reply(reply):
+            if not self._is_busy_reply(reply):
                 self._remember(msg.id, reply)
             self._send(envelope, reply)
             return
         # a long op
-        assert msg is not None
         if self._long_running is not None:
             elapsed_ms = int((time.monotonic() - self._long_started) * 1000)
             err = OpError(
                 "busy",
-                f"{self.ops[msg.op].name}: a long op ({self._long_running}) is running; retry later",
+                f"{msg.op}: a long op ({self._long_running}) is running; retry later",
                 None,
                 retry_after_ms=max(50, min(1000, elapsed_ms)),
             )
@@ -284,17 +288,24 @@ class Service:
             self._work.append((self.ops[msg.op], msg))
             self._work_cv.notify()
 
-    @staticmethod
-    def _peek_id(body: list) -> str | None:
-        if not body or len(body[0]) > E.MAX_HEADER_BYTES:
-            return None
+    def handle_or_remember(self, body: list) -> tuple[Message | None, list | None]:
+        """Decode; a repeated id is answered from the reply memory. Returns (msg, reply) where reply is set when
+        the answer is already known (an error or a remembered reply), and None when the op must run."""
         try:
-            header = json.loads(body[0].bytes)
-        except (ValueError, RecursionError):
-            return None
-        if not isinstance(header, dict):
-            return None
-        return E.recover_op_id(header)[1]
+            msg = E.decode_request(body)
+        except OpError as e:
+            self.stats["errors"] += 1
+            header_op, header_id = None, None
+            try:
+                header_op, header_id = E.recover_op_id(E.parse_header(E._frame_view(body[0])))
+            except (OpError, IndexError):
+                pass
+            return None, E.encode_error(header_op, header_id, e)
+        remembered = self._replies.get(msg.id)
+        if remembered is not None:
+            self.stats["resent"] += 1
+            return msg, remembered
+        return msg, None
 
     @staticmethod
     def _is_busy_reply(reply: list) -> bool:
