@@ -1,0 +1,302 @@
+"""The Convert flow, client side: image -> NN `predict` -> drop unusable keypoints -> scene `solve_pnp` -> pose.
+
+`Predictor` holds one client per service, the 3D keypoint set and the PnP settings. `predict(image, camera)`
+returns the predict result of CONTRACTS.md:
+
+    {"keypoints": [{"name", "uv", "cov", "score", "visible_pred", "used"}],
+     "pose": {"R", "t", "frame": "T_cam_model", "method", "inliers", "reproj_err_px", "cov6", "success", ...},
+     "timing_ms": {"decode", "nn", "pnp", "total"}, ...}
+
+- The keypoints come back from the NN service in the order of the keypoint-set file (the checkpoint stores the
+  set's sha256 and the request carries it, so a mismatch is refused by the NN service).
+- A keypoint is used for PnP when its uv is finite, its score ≥ min_score and it lies on the image
+  (pnp.select_keypoints). `inliers` are indices into the full keypoint list.
+- A distorted camera (scene_server/camera.py owns distortion): the photo is undistorted to the pinhole K before
+  the network, because the network was trained on pinhole renders; keypoints, covariances and the pose are then
+  in that undistorted image (`image_frame: "undistorted"`).
+- Too few usable keypoints is a result, not an error: pose.success is false and pose.notes says why.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from protocol.client import Client, RemoteError
+from protocol.service import Image
+from scene_server.camera import Camera, project, undistort_image
+
+from .pnp import DEFAULT_METHOD, DEFAULT_RANSAC_PX, METHODS, select_keypoints
+
+DEFAULT_MIN_SCORE = 0.1
+
+
+# ---------------------------------------------------------------------------------------------- PnP spec
+
+
+@dataclass(frozen=True)
+class PnPSpec:
+    """A PnP configuration written like the result's `method`: "[ransac+]METHOD[+lm|+weighted]", e.g.
+    "epnp_iterative", "ransac+sqpnp", "iterative+weighted"."""
+
+    method: str = DEFAULT_METHOD
+    ransac: bool = False
+    refine: str | None = None
+    ransac_px: float = DEFAULT_RANSAC_PX
+
+    @classmethod
+    def parse(cls, text: str, ransac_px: float = DEFAULT_RANSAC_PX) -> PnPSpec:
+        parts = [p for p in text.strip().lower().split("+") if p]
+        ransac = bool(parts) and parts[0] == "ransac"
+        if ransac:
+            parts = parts[1:]
+        refine = None
+        if parts and parts[-1] in ("lm", "weighted"):
+            refine = parts.pop()
+        if len(parts) != 1 or parts[0] not in METHODS:
+            raise ValueError(
+                f"PnP spec {text!r}: expected [ransac+]METHOD[+lm|+weighted] with METHOD one of {list(METHODS)}"
+            )
+        return cls(parts[0], ransac, refine, ransac_px)
+
+    def __str__(self) -> str:
+        return ("ransac+" if self.ransac else "") + self.method + (f"+{self.refine}" if self.refine else "")
+
+    def args(self) -> dict:
+        a: dict = {"method": self.method, "ransac": self.ransac, "ransac_px": self.ransac_px}
+        if self.refine:
+            a["refine"] = self.refine
+        return a
+
+
+# ---------------------------------------------------------------------------------------------- keypoint set
+
+
+@dataclass
+class KeypointSet:
+    """A `keyloc.keypoints` v1 file: names and model-frame xyz (m), the set's sha256 and its mesh."""
+
+    names: list[str]
+    xyz: np.ndarray  # [K, 3] metres
+    sha256: str | None
+    mesh_path: Path | None
+    scale_to_m: float
+    path: Path | None = None
+
+
+def load_keypoint_set(path: str | Path) -> KeypointSet:
+    """Read a keypoint-set file with the Generate flow's reader (scene_server/generate/keypoints_file.py: format,
+    version, units and the canonical sha256 are checked). A relative mesh path is resolved against the current
+    folder first, then the file's folder. Raises ValueError (KeypointFileError) on a bad file."""
+    from scene_server.generate.keypoints_file import load_keypoints
+
+    path = Path(path)
+    ks = load_keypoints(path)
+    mesh_path = None
+    if ks.mesh.path:
+        mesh_path = Path(ks.mesh.path)
+        if not mesh_path.is_absolute() and not mesh_path.exists():
+            mesh_path = path.parent / mesh_path
+    return KeypointSet(ks.names, ks.xyz, ks.sha256, mesh_path, float(ks.mesh.scale_to_m), path)
+
+
+# ---------------------------------------------------------------------------------------------- priors
+
+
+def load_prior(path: str | Path, keypoints: KeypointSet, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A `--prior FILE` (CONTRACTS.md) as (prior_uv [K,2] float64, prior_valid [K] bool), in the pixels of the
+    image sent to the network. A pose prior is projected with the pinhole K; points behind the camera are
+    invalid. Joint priors belong to articulated models and are refused here."""
+    d = json.loads(Path(path).read_text())
+    kind = d.get("type")
+    n = len(keypoints.names)
+    if kind == "pose":
+        if d.get("frame", "T_cam_model") != "T_cam_model":
+            raise ValueError(f"{path}: a pose prior must be in frame T_cam_model")
+        R = np.asarray(d["R"], np.float64).reshape(3, 3)
+        t = np.asarray(d["t"], np.float64).reshape(3)
+        uv, z = project(keypoints.xyz, K, R, t)
+        valid = np.isfinite(uv).all(axis=1) & (z > 0)
+        return np.where(valid[:, None], uv, 0.0), valid
+    if kind == "uv":
+        uv = np.asarray(d["uv"], np.float64).reshape(-1, 2)
+        if len(uv) != n:
+            raise ValueError(f"{path}: {len(uv)} prior points for {n} keypoints")
+        valid = np.isfinite(uv).all(axis=1)
+        return np.where(valid[:, None], uv, 0.0), valid
+    if kind == "joints":
+        raise ValueError(
+            f"{path}: a joint-angle prior needs an articulated (robot) model; this keypoint set is rigid"
+        )
+    raise ValueError(f"{path}: prior type must be 'pose', 'uv' or 'joints', got {kind!r}")
+
+
+# ---------------------------------------------------------------------------------------------- predictor
+
+
+@dataclass
+class PredictConfig:
+    pnp: PnPSpec = field(default_factory=PnPSpec)
+    mc: int = 1  # MC-dropout passes t (1 = deterministic)
+    min_score: float = DEFAULT_MIN_SCORE
+    cov_method: str | None = None  # NN covariance method; None = the NN service's default
+    encoding: str = "png"  # how the image travels: "png" (lossless) or "raw"
+
+
+class Predictor:
+    """image -> pose through the two services. Loads the model into the NN service once."""
+
+    def __init__(
+        self,
+        scene_ep: str,
+        nn_ep: str,
+        model_path: str | Path,
+        keypoints: KeypointSet,
+        config: PredictConfig | None = None,
+    ) -> None:
+        self.scene = Client(scene_ep, name="keyloc-predict")
+        self.nn = Client(nn_ep, name="keyloc-predict")
+        self.keypoints = keypoints
+        self.config = config or PredictConfig()
+        self.model_path = str(Path(model_path).resolve())
+        self.model_info, _ = self.nn.call("load", {"path": self.model_path})
+
+    def close(self) -> None:
+        self.scene.close()
+        self.nn.close()
+
+    def __enter__(self) -> Predictor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- stages
+
+    def nn_predict(
+        self, image: np.ndarray, prior_uv: np.ndarray | None = None, prior_valid: np.ndarray | None = None
+    ) -> dict:
+        args: dict = {"t": int(self.config.mc)}
+        if self.config.cov_method:
+            args["cov_method"] = self.config.cov_method
+        if self.keypoints.sha256:
+            args["keypoints_sha256"] = self.keypoints.sha256
+        bufs: dict = {"image": Image(image, "png") if self.config.encoding == "png" else image}
+        if prior_uv is not None:
+            bufs["prior_uv"] = np.ascontiguousarray(prior_uv, dtype=np.float64)
+            bufs["prior_valid"] = np.ascontiguousarray(
+                np.ones(len(prior_uv), bool) if prior_valid is None else prior_valid, dtype=bool
+            )
+        result, _ = self.nn.call("predict", args, bufs)
+        n = len(self.keypoints.names)
+        if len(result.get("keypoints", [])) != n:
+            raise ValueError(
+                f"the model predicts {len(result.get('keypoints', []))} keypoints, the set has {n}"
+            )
+        return result
+
+    def solve(
+        self, uv: np.ndarray, cov: np.ndarray, K: np.ndarray, used: np.ndarray, spec: PnPSpec | None = None
+    ) -> dict:
+        """solve_pnp on the used keypoints (scene service); inliers mapped back to full-list indices."""
+        spec = spec or self.config.pnp
+        args = {**spec.args(), "K": np.asarray(K, np.float64).tolist()}
+        bufs = {"xyz": self.keypoints.xyz[used], "uv": uv[used]}
+        if np.all(np.isfinite(cov[used])):
+            bufs["cov"] = np.ascontiguousarray(cov[used])
+        try:
+            pose, _ = self.scene.call("solve_pnp", args, bufs)
+        except RemoteError as e:
+            if e.code != "not_enough_keypoints":
+                raise
+            return _failed_pose(str(spec), [e.message])
+        pose["inliers"] = [int(used[i]) for i in pose["inliers"]]
+        pose.pop("residuals_px", None)
+        return pose
+
+    # -- the whole flow
+
+    def predict(
+        self,
+        image: np.ndarray,
+        camera: Camera,
+        prior_uv: np.ndarray | None = None,
+        prior_valid: np.ndarray | None = None,
+        decode_ms: float = 0.0,
+    ) -> dict:
+        t0 = time.perf_counter()
+        if image.shape[:2] != (camera.height, camera.width):
+            raise ValueError(
+                f"image is {image.shape[1]}x{image.shape[0]} but the camera is {camera.width}x{camera.height}"
+            )
+        undistorted = camera.has_distortion
+        if undistorted:
+            image = undistort_image(image, camera)
+        t1 = time.perf_counter()
+        nn = self.nn_predict(image, prior_uv, prior_valid)
+        t2 = time.perf_counter()
+        kps = nn["keypoints"]
+        uv = np.array([k["uv"] for k in kps], np.float64).reshape(-1, 2)
+        cov = np.array([k["cov"] for k in kps], np.float64).reshape(-1, 2, 2)
+        score = np.array([k["score"] for k in kps], np.float64)
+        used = select_keypoints(uv, score, self.config.min_score, (camera.width, camera.height))
+        pose = self.solve(uv, cov, camera.K, used)
+        t3 = time.perf_counter()
+        out_kps = []
+        for j, k in enumerate(kps):
+            out_kps.append(
+                {
+                    "name": self.keypoints.names[j],
+                    "uv": k["uv"],
+                    "cov": k["cov"],
+                    "score": k["score"],
+                    "visible_pred": k.get("visible_pred", bool(score[j] >= self.config.min_score)),
+                    "used": bool(j in set(used.tolist())),
+                }
+            )
+        return {
+            "keypoints": out_kps,
+            "pose": pose,
+            "timing_ms": {
+                "decode": decode_ms,
+                "undistort": 1e3 * (t1 - t0),
+                "nn": 1e3 * (t2 - t1),
+                "pnp": 1e3 * (t3 - t2),
+                "total": decode_ms + 1e3 * (t3 - t0),
+            },
+            "covariance": nn.get("covariance"),
+            "nn_timing_ms": nn.get("timing_ms"),
+            "image_frame": "undistorted" if undistorted else "original",
+            "K": camera.K.tolist(),
+            "image_size": [camera.width, camera.height],
+            "keypoints_sha256": self.keypoints.sha256,
+            "model": self.model_path,
+            "mc": int(self.config.mc),
+            "min_score": self.config.min_score,
+        }
+
+
+def _failed_pose(method: str, notes: list[str]) -> dict:
+    return {
+        "R": None,
+        "t": None,
+        "frame": "T_cam_model",
+        "method": method,
+        "inliers": [],
+        "reproj_err_px": None,
+        "cov6": None,
+        "success": False,
+        "requested": method,
+        "notes": notes,
+    }
+
+
+def pose_arrays(pose: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """(R, t) of a result's pose, or None when it failed."""
+    if not pose.get("success"):
+        return None
+    return np.asarray(pose["R"], np.float64), np.asarray(pose["t"], np.float64)
