@@ -175,3 +175,13 @@ def test_vsd_recall_of_the_gt_in_a_synthetic_depth_image_is_one(lmo):
         shifted, targets, lmo["scenes"], lmo["models"], depth_loader=lambda s, i: depth[i]
     )
     assert 0.0 < ar2["ar_vsd"] < 1.0
+
+
+def test_fast_silhouettes_of_the_lmo_models_equal_the_plain_union(lmo):
+    scene = lmo["scenes"][2]
+    for g in scene.gt[3]:
+        m = lmo["models"][g.obj_id]
+        fast = pe.silhouette_polygon(m.pts, m.faces, scene.K[3], g.R, g.t, method="arrangement")
+        plain = pe.silhouette_polygon(m.pts, m.faces, scene.K[3], g.R, g.t, method="union")
+        assert plain.area > 100, g.obj_id
+        assert fast.symmetric_difference(plain).area <= 1e-9 * plain.area, g.obj_id

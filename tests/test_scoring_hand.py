@@ -232,3 +232,13 @@ def test_bop_csv_rejects_a_malformed_line(tmp_path):
     p.write_text("scene_id,im_id,obj_id,score,R,t,time\n2,3,1,1.0,1 0 0 0 1 0 0 0,0 0 1000,-1\n")
     with pytest.raises(ValueError, match="line 2: R must have 9 numbers"):
         bop_csv.read_bop_csv(p)
+
+
+@pytest.mark.parametrize("deg", [0.0, 35.0, 80.0, 125.0])
+def test_fast_silhouette_equals_the_plain_union_of_triangles(torus, deg):
+    v, f = np.asarray(torus.vertices), np.asarray(torus.faces)
+    R = rot(deg, [1.0, 0.3, 0.0]) @ R_G  # from face-on (a ring with a hole) to edge-on (self-occluding)
+    fast = pe.silhouette_polygon(v, f, K, R, T_G, method="arrangement")
+    plain = pe.silhouette_polygon(v, f, K, R, T_G, method="union")
+    assert plain.area > 100
+    assert fast.symmetric_difference(plain).area <= 1e-9 * plain.area
