@@ -197,6 +197,12 @@ class HeatmapHead(nn.Module):
         super().__init__()
         self.heat = nn.Conv2d(cin, k, 1)
         self.logvar = nn.Conv2d(cin, k, 1) if logvar else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # Small output init: the first heatmaps are near zero instead of O(1) noise (which MSE then has to undo).
+        nn.init.normal_(self.heat.weight, std=1e-3)
+        nn.init.zeros_(self.heat.bias)
         if self.logvar is not None:
             nn.init.zeros_(self.logvar.weight)
             nn.init.zeros_(self.logvar.bias)

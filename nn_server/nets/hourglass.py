@@ -29,8 +29,12 @@ class HourglassConfig:
     dropout_p: float = 0.1
     prior_channels: bool = False  # PK input: 3 + num_keypoints channels
     logvar_head: bool = False
+    # "batch" (Newell) or "group": GroupNorm is per-sample, so a DDP run equals one process on the whole batch
+    norm: str = "batch"
 
     def __post_init__(self) -> None:
+        if self.norm not in ("batch", "group"):
+            raise ValueError("norm must be 'batch' or 'group'")
         for f in ("num_keypoints", "stacks", "blocks", "features", "depth"):
             if int(getattr(self, f)) < 1:
                 raise ValueError(f"{f} must be >= 1")
@@ -38,20 +42,24 @@ class HourglassConfig:
             raise ValueError("features must be even")
 
 
+def norm_layer(c: int, kind: str) -> nn.Module:
+    return nn.BatchNorm2d(c) if kind == "batch" else nn.GroupNorm(min(8, c), c)
+
+
 class Residual(nn.Module):
     """Pre-activation bottleneck residual module (BN-ReLU-1x1, BN-ReLU-3x3, BN-ReLU-1x1) + skip."""
 
-    def __init__(self, cin: int, cout: int) -> None:
+    def __init__(self, cin: int, cout: int, norm: str = "batch") -> None:
         super().__init__()
         mid = max(cout // 2, 1)
         self.body = nn.Sequential(
-            nn.BatchNorm2d(cin),
+            norm_layer(cin, norm),
             nn.ReLU(inplace=False),
             nn.Conv2d(cin, mid, 1, bias=False),
-            nn.BatchNorm2d(mid),
+            norm_layer(mid, norm),
             nn.ReLU(inplace=True),
             nn.Conv2d(mid, mid, 3, padding=1, bias=False),
-            nn.BatchNorm2d(mid),
+            norm_layer(mid, norm),
             nn.ReLU(inplace=True),
             nn.Conv2d(mid, cout, 1),
         )
@@ -61,21 +69,21 @@ class Residual(nn.Module):
         return self.body(x) + self.skip(x)
 
 
-def _res_seq(n: int, c: int) -> nn.Sequential:
-    return nn.Sequential(*[Residual(c, c) for _ in range(n)])
+def _res_seq(n: int, c: int, norm: str = "batch") -> nn.Sequential:
+    return nn.Sequential(*[Residual(c, c, norm) for _ in range(n)])
 
 
 class Hourglass(nn.Module):
     """One hourglass, unrolled by level so that it can be split at the innermost dropout."""
 
-    def __init__(self, depth: int, f: int, blocks: int, dropout_p: float) -> None:
+    def __init__(self, depth: int, f: int, blocks: int, dropout_p: float, norm: str = "batch") -> None:
         super().__init__()
         self.depth = depth
-        self.up1 = nn.ModuleList([_res_seq(blocks, f) for _ in range(depth)])
-        self.low1 = nn.ModuleList([_res_seq(blocks, f) for _ in range(depth)])
-        self.low3 = nn.ModuleList([_res_seq(blocks, f) for _ in range(depth)])
+        self.up1 = nn.ModuleList([_res_seq(blocks, f, norm) for _ in range(depth)])
+        self.low1 = nn.ModuleList([_res_seq(blocks, f, norm) for _ in range(depth)])
+        self.low3 = nn.ModuleList([_res_seq(blocks, f, norm) for _ in range(depth)])
         self.dropout = MCDropout(dropout_p)
-        self.bottleneck = _res_seq(blocks, f)
+        self.bottleneck = _res_seq(blocks, f, norm)
 
     def encode(self, x: torch.Tensor) -> dict:
         skips = []
@@ -111,24 +119,25 @@ class HourglassNet(nn.Module):
         f = cfg.features
         c1 = max(f // 4, 16)
         c2 = max(f // 2, 16)
+        nm = cfg.norm
         self.stem = nn.Sequential(
             nn.Conv2d(self.in_channels, c1, 7, stride=2, padding=3, bias=False),
-            nn.BatchNorm2d(c1),
+            norm_layer(c1, nm),
             nn.ReLU(inplace=True),
-            Residual(c1, c2),
+            Residual(c1, c2, nm),
             nn.MaxPool2d(2),
-            Residual(c2, c2),
-            Residual(c2, f),
+            Residual(c2, c2, nm),
+            Residual(c2, f, nm),
         )
         self.hgs = nn.ModuleList(
-            [Hourglass(cfg.depth, f, cfg.blocks, cfg.dropout_p) for _ in range(cfg.stacks)]
+            [Hourglass(cfg.depth, f, cfg.blocks, cfg.dropout_p, nm) for _ in range(cfg.stacks)]
         )
         self.post = nn.ModuleList(
             [
                 nn.Sequential(
-                    _res_seq(cfg.blocks, f),
+                    _res_seq(cfg.blocks, f, nm),
                     nn.Conv2d(f, f, 1, bias=False),
-                    nn.BatchNorm2d(f),
+                    norm_layer(f, nm),
                     nn.ReLU(inplace=True),
                 )
                 for _ in range(cfg.stacks)
@@ -139,9 +148,7 @@ class HourglassNet(nn.Module):
         self.merge_heat = nn.ModuleList([nn.Conv2d(k, f, 1) for _ in range(cfg.stacks - 1)])
         default_init(self)
         for h in self.heads:
-            if h.logvar is not None:
-                nn.init.zeros_(h.logvar.weight)
-                nn.init.zeros_(h.logvar.bias)
+            h.reset_parameters()
 
     def forward_prefix(self, x: torch.Tensor) -> dict:
         base = self.stem(x)
