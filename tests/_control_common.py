@@ -35,28 +35,36 @@ def write_object(tmp: Path, n_kp: int = 24, seed: int = 3) -> tuple[Path, Path, 
     mesh.export(mesh_path)
     lm = load_mesh(mesh_path, "m")
     pts, _ = trimesh.sample.sample_surface(lm.mesh, n_kp, seed=seed)
+    kp_path = write_keypoints(tmp / "kp.json", lm, pts, seed)
+    return mesh_path, kp_path, np.asarray(pts, dtype=np.float64)
+
+
+def write_keypoints(path: Path, lm, pts: np.ndarray, seed: int = 0) -> Path:
+    """A keypoint-set file (keyloc.keypoints v1, canonical hash) of points on a LoadedMesh."""
+    from scene_server.generate.keypoints_file import canonical_sha256
+
+    names = [f"kp{i:02d}" for i in range(len(pts))]
     kp = {
         "format": "keyloc.keypoints",
         "version": 1,
         "units": "m",
-        "mesh": {"path": str(mesh_path), "sha256": lm.sha256, "scale_to_m": 1.0},
+        "mesh": {"path": str(lm.path), "sha256": lm.sha256, "scale_to_m": lm.scale_to_m},
         "frame": "mesh",
         "keypoints": [
             {
-                "name": f"kp{i:02d}",
+                "name": n,
                 "xyz": [float(x) for x in p],
                 "normal": [0.0, 0.0, 1.0],
                 "source": "random",
                 "link": None,
             }
-            for i, p in enumerate(pts)
+            for n, p in zip(names, pts)
         ],
-        "seeder": {"method": "random", "seed": seed, "n": n_kp},
-        "sha256": "",
+        "seeder": {"method": "random", "seed": seed, "n": len(pts)},
+        "sha256": canonical_sha256(names, np.asarray(pts)),
     }
-    kp_path = tmp / "kp.json"
-    kp_path.write_text(json.dumps(kp))
-    return mesh_path, kp_path, np.asarray(pts, dtype=np.float64)
+    path.write_text(json.dumps(kp))
+    return path
 
 
 def small_config(**kw) -> RandomizationConfig:

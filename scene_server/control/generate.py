@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -78,16 +77,18 @@ class Job:
     antialias: bool
 
 
-def load_keypoints_file(path: str | Path, loaded_mesh=None) -> tuple[dict, np.ndarray]:
-    """The keypoint-set file's JSON and its (K, 3) xyz in metres, validated against the mesh when the Generate
-    flow's keypoints_file module is available."""
-    d = json.loads(Path(path).read_text())
-    if d.get("format") != "keyloc.keypoints":
-        raise GenerateError(f"{path}: not a keyloc.keypoints file")
-    xyz = np.asarray([k["xyz"] for k in d["keypoints"]], dtype=np.float64).reshape(-1, 3)
-    if len(xyz) == 0:
+def load_keypoints_file(path: str | Path, loaded_mesh) -> tuple[dict, np.ndarray]:
+    """The keypoint-set file's canonical JSON and its (K, 3) xyz in metres, validated against the mesh (hash,
+    scale, on-surface distance) by the Generate flow's keypoints_file module."""
+    from scene_server.generate.keypoints_file import KeypointFileError, load_keypoints
+
+    try:
+        ks = load_keypoints(path, loaded_mesh)
+    except KeypointFileError as e:
+        raise GenerateError(f"{path}: {e}") from None
+    if len(ks.keypoints) == 0:
         raise GenerateError(f"{path}: no keypoints")
-    return d, xyz
+    return ks.to_json(), ks.xyz
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -148,10 +149,6 @@ def _worker_close() -> None:
 # main side
 
 
-def _sha256_json(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
-
-
 def _clear_temporaries(split_dir: Path) -> int:
     n = 0
     if not split_dir.is_dir():
@@ -197,7 +194,7 @@ def generate(
         "randomization": cfg.to_json(),
         "mesh_sha256": lm.sha256,
         "units": lm.units_chosen,
-        "keypoints_sha256": kp_json.get("sha256") or _sha256_json(kp_json["keypoints"]),
+        "keypoints_sha256": kp_json["sha256"],
         "split": split,
         "obj_id": obj_id,
         "antialias": bool(antialias),
@@ -307,10 +304,12 @@ def generate(
     last_rebuild = time.monotonic()
     t0 = time.monotonic()
     rendered = 0
+    times: list[float] = []
 
     def finished(i: int) -> None:
         nonlocal last_rebuild, rendered
         rendered += 1
+        times.append(time.monotonic())
         s = scene_and_image(i)[0]
         count[s] += 1
         dirty.add(s)
@@ -345,7 +344,13 @@ def generate(
         if not (writer.scene_dir(s) / "scene_gt.json").exists():
             writer.rebuild_scene(s)
     elapsed = time.monotonic() - t0
+    # steady rate: after each worker's first frame (which pays its start-up)
+    k = min(workers, len(times) - 1)
+    steady = (
+        (len(times) - 1 - k) / (times[-1] - times[k]) if len(times) - 1 > k and times[-1] > times[k] else 0.0
+    )
     return {
+        "steady_frames_per_s": steady,
         "out": str(out),
         "n_frames": n_total,
         "rendered": rendered,
