@@ -31,7 +31,9 @@ Two patches, both applied by `import_pyrender()`:
    which pyrender.renderer's `glEnable(GL_CULL_FACE)` is ignored (other users of pyrender are unaffected).
 4. pyrender's EGLPlatform.delete_context calls eglTerminate on the display, which every EGL context of the
    process shares: closing one renderer broke all others (EGL_BAD_DISPLAY). The patched delete_context
-   destroys only its own context and leaves the display initialised.
+   destroys only its own context and leaves the display initialised. And its make_uncurrent is a no-op, so a
+   context stayed current on the thread that last rendered and no other thread could use it (EGL_BAD_ACCESS);
+   the patched one releases it, so a renderer can serve the socket thread and the long-op worker in turn.
 
 OSMesa has no framebuffer objects in pyrender (it renders into the context's own single-sample buffer), so
 patch 2 does not apply there, and a size change re-creates the context (see render.Renderer.resize).
@@ -152,7 +154,14 @@ def import_pyrender():
                     self._egl_context = None
                 self._egl_display = None  # shared by every context: not terminated
 
+            def _make_uncurrent(self):
+                from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglMakeCurrent
+
+                if self._egl_display is not None:
+                    eglMakeCurrent(self._egl_display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+
             _egl.EGLPlatform.delete_context = _delete_context
+            _egl.EGLPlatform.make_uncurrent = _make_uncurrent
         _pyrender = pyrender
     return _pyrender
 

@@ -20,6 +20,7 @@ Per-trimesh pyrender meshes (and face-id meshes) are cached by object identity a
 
 from __future__ import annotations
 
+import atexit
 import threading
 import weakref
 from collections import OrderedDict
@@ -152,18 +153,40 @@ def _decode24(rgb: np.ndarray) -> np.ndarray:
     return c[..., 0] | (c[..., 1] << 8) | (c[..., 2] << 16)
 
 
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:
+    # Free GL contexts before interpreter shutdown; pyrender's __del__ at shutdown prints PyOpenGL noise.
+    for r in list(_LIVE):
+        try:
+            r.close()
+        except Exception:
+            pass
+
+
 class Renderer:
     """One offscreen GL context and its mesh cache, reused across frames (not thread-safe across calls without
     its internal lock, which every public method takes)."""
 
     def __init__(self, width: int, height: int) -> None:
         self.width, self.height = int(width), int(height)
-        self._r = pyrender.OffscreenRenderer(self.width, self.height)
-        gl.patch_renderer(self._r._renderer)
+        self._r = self._new_gl(self.width, self.height)
         self._lock = threading.RLock()
         # id(trimesh) -> (weakref to trimesh, pyrender mesh); LRU order
         self._meshes: OrderedDict[int, tuple[weakref.ref, object]] = OrderedDict()
         self._face_meshes: OrderedDict[int, tuple[weakref.ref, object]] = OrderedDict()
+        _LIVE.add(self)
+
+    @staticmethod
+    def _new_gl(width: int, height: int):
+        r = pyrender.OffscreenRenderer(width, height)
+        gl.patch_renderer(r._renderer)
+        # pyrender leaves a new context current on the creating thread; release it so that any thread (the
+        # service's socket thread or its long-op worker) can make it current for a pass.
+        r._platform.make_uncurrent()
+        return r
 
     # --------------------------------------------------------------------------------------------- caches
 
@@ -203,8 +226,7 @@ class Renderer:
                     self._r.delete()
                     self._meshes.clear()
                     self._face_meshes.clear()
-                    self._r = pyrender.OffscreenRenderer(width, height)
-                    gl.patch_renderer(self._r._renderer)
+                    self._r = self._new_gl(width, height)
 
     def _depth_range(self, objects: list[SceneObject]) -> tuple[float, float]:
         zmin, zmax = np.inf, -np.inf
@@ -330,9 +352,18 @@ class Renderer:
                 color = np.ascontiguousarray(color, dtype=np.uint8)
             return RenderResult(rgb=color, depth=depth, instance=instance, face_id=face_id)
 
-    def render_depth(self, objects: list[SceneObject], K: np.ndarray) -> np.ndarray:
+    def render_depth(
+        self,
+        objects: list[SceneObject],
+        K: np.ndarray,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+    ) -> np.ndarray:
         """Single-sample depth (float32 metres, 0 = no surface) of `objects`, e.g. one object's full mask."""
         with self._lock:
+            if width is not None or height is not None:
+                self.resize(width or self.width, height or self.height)
             meshes = [self._pyrender_mesh(o.mesh) for o in objects]
             scene, _ = self._scene(
                 objects, np.asarray(K, np.float64), meshes, [0.0, 0.0, 0.0, 1.0], (0, 0, 0), []
