@@ -185,3 +185,20 @@ def test_fast_silhouettes_of_the_lmo_models_equal_the_plain_union(lmo):
         plain = pe.silhouette_polygon(m.pts, m.faces, scene.K[3], g.R, g.t, method="union")
         assert plain.area > 100, g.obj_id
         assert fast.symmetric_difference(plain).area <= 1e-9 * plain.area, g.obj_id
+
+
+def test_visib_gt_min_drops_barely_visible_gt_from_the_targets(lmo):
+    ests = bop_csv.read_bop_csv(lmo["vectors"] / GT_AS_EST)
+    scene = lmo["scenes"][2]
+    targets = lmo["targets"]
+    target_keys = {(t["im_id"], t["obj_id"]) for t in targets}
+    expected = sum(
+        1
+        for im, gts in scene.gt.items()
+        for g in gts
+        if (im, g.obj_id) in target_keys and g.visib_fract >= 0.1
+    )
+    valid = rc.gt_valid_masks(targets, lmo["scenes"], visib_gt_min=0.1)
+    errs = rc.calc_errors("mssd", ests, targets, lmo["scenes"], lmo["models"], n_top=-1)
+    res = rc.localization_recall(errs, 0.05, targets, lmo["scenes"], valid, n_top=-1, normalize=None)
+    assert res["targets_count"] == expected < len(targets) and res["recall"] == 1.0
