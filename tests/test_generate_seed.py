@@ -154,3 +154,16 @@ def test_orb_on_the_textured_fuze_bottle(shared_data, renderer):
     ks = seed_keypoints(lm, "orb", 8, seed=0, views=VIEWS, renderer=renderer)
     assert sum(k.source == "orb" for k in ks.keypoints) >= 4
     assert surface_distance(lm.mesh, ks.xyz).max() < 1e-6 * lm.diameter
+
+
+def test_keyloc_seed_command_writes_a_valid_file(box_mesh, tmp_path, capsys):
+    from clients.cli import main
+
+    out = tmp_path / "kp.json"
+    rc = main(
+        ["seed", "--mesh", box_mesh.path, "--method", "fps", "-n", "6", "--views", "4", "--out", str(out)]
+    )
+    assert rc == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    ks = load_keypoints(out, box_mesh)
+    assert len(ks.keypoints) == 6 and ks.seeder.method == "fps" and ks.seeder.views == 4

@@ -331,7 +331,7 @@ def import_keypoints(loaded, xyz_m: np.ndarray, names: list[str] | None = None) 
     if len(names) != len(xyz_m):
         raise SeedError("names and points differ in length")
     warnings = []
-    if len(dist) and float(np.max(dist)) > 0:
+    if len(dist) and float(np.max(dist)) > 1e-9:
         warnings.append(f"imported points snapped to the surface by up to {float(np.max(dist)):.3g} m")
     fn = np.asarray(loaded.mesh.face_normals, np.float64)[np.asarray(tri)]
     kps = [

@@ -1,0 +1,82 @@
+"""`keyloc seed`: propose N keypoints on a CAD model and write a keyloc.keypoints v1 file.
+
+Runs in-process: it calls the same library the scene service's `seed` op calls (scene_server.mesh.load_mesh,
+scene_server.generate.seed.seed_keypoints), so no service is started and `--scene` is not needed.
+
+    keyloc seed --mesh M --method {random,fps,orb,sift,surf} -n N --out kp.json
+                [--seed S] [--views V] [--min-spacing M] [--units m|mm|auto]
+    keyloc seed --mesh M --method imported --points P.json --out kp.json   # [[x, y, z], ...] in metres, or
+                [--kpts3d-dataset lmo --kpts3d-obj 1]                        # the semantic-keypoints file (mm)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "seed",
+        help="propose N keypoints on a CAD model (random, fps, orb, sift, surf, imported)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--mesh", required=True, help="mesh file (.obj, .ply, .glb/.gltf, .stl)")
+    p.add_argument("--method", required=True, choices=("random", "fps", "orb", "sift", "surf", "imported"))
+    p.add_argument("-n", type=int, default=12, help="number of keypoints (default 12)")
+    p.add_argument("--out", required=True, help="keypoint-set JSON to write")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--views", type=int, default=24, help="rendered views (default 24)")
+    p.add_argument("--min-spacing", type=float, default=None, help="metres (default 2%% of the diameter)")
+    p.add_argument("--units", choices=("auto", "m", "mm"), default="auto")
+    p.add_argument("--points", help="imported: JSON [[x, y, z], ...] in metres, or a kpts3d file")
+    p.add_argument(
+        "--kpts3d-dataset", default=None, help="imported: dataset key of a kpts3d file (mm), e.g. lmo"
+    )
+    p.add_argument("--kpts3d-obj", type=int, default=None, help="imported: obj_id in the kpts3d file")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from scene_server.generate.keypoints_file import save_keypoints
+    from scene_server.generate.seed import SeedError, import_keypoints, read_kpts3d_json, seed_keypoints
+    from scene_server.mesh import MeshLoadError, load_mesh
+
+    try:
+        lm = load_mesh(args.mesh, units=args.units)
+    except MeshLoadError as e:
+        print(f"keyloc seed: {e}", file=sys.stderr)
+        return 2
+    for w in lm.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(
+        f"mesh {lm.path}: {lm.n_vertices} vertices, {lm.n_faces} faces, units {lm.units_chosen}, "
+        f"diameter {lm.diameter:.6g} m"
+    )
+    try:
+        if args.method == "imported":
+            if not args.points:
+                print("keyloc seed: --method imported needs --points", file=sys.stderr)
+                return 2
+            if args.kpts3d_dataset is not None:
+                pts = read_kpts3d_json(args.points, args.kpts3d_dataset, args.kpts3d_obj)
+            else:
+                pts = np.asarray(json.loads(open(args.points).read()), np.float64)
+            ks = import_keypoints(lm, pts)
+        else:
+            ks = seed_keypoints(
+                lm, args.method, args.n, seed=args.seed, views=args.views, min_spacing_m=args.min_spacing
+            )
+    except (SeedError, ValueError, KeyError, OSError) as e:
+        print(f"keyloc seed: {e}", file=sys.stderr)
+        return 1
+    for w in ks.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    path = save_keypoints(ks, args.out)
+    sources = sorted({k.source for k in ks.keypoints})
+    print(f"wrote {path}: {len(ks.keypoints)} keypoints ({', '.join(sources)}), sha256 {ks.sha256}")
+    return 0
