@@ -182,3 +182,16 @@ def test_score_over_a_real_socket(scene_service):
         with pytest.raises(RemoteError) as e:
             c.call("score", {"metrics": ["proj"]}, box_buffers(), timeout_s=30)
         assert e.value.code == "bad_request" and e.value.field == "K"
+
+
+def test_score_a_mesh_loaded_over_the_socket(scene_service, tmp_path):
+    path = tmp_path / "box_score.ply"
+    BOX.export(path)
+    bufs = {k: v for k, v in box_buffers().items() if not k.startswith("model_")}
+    with Client(scene_service) as c:
+        loaded, _ = c.call("load_mesh", {"path": str(path), "units": "m"}, timeout_s=30)
+        args = {"mesh_id": loaded["mesh_id"], "K": K, "metrics": ["add", "iou"], "model_info": BOX_INFO_MM}
+        result, _ = c.call("score", args, bufs, timeout_s=30)
+    assert result["errors"]["add_m"][1] == pytest.approx(0.013)
+    assert result["errors"]["iou"][2] == pytest.approx(1.0)  # the symmetric pose has the same silhouette
+    assert result["diameter_m"] == pytest.approx(loaded["diameter"])
