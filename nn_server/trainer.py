@@ -566,29 +566,47 @@ class TrainLog:
             csv.DictWriter(f, fieldnames=self.FIELDS).writerow({k: row.get(k, "") for k in self.FIELDS})
 
     def plot(self, png: str | Path) -> Path:
-        import matplotlib
+        return plot_curve(self.path, png)
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
 
-        with open(self.path) as f:
-            rows = list(csv.DictReader(f))
-        steps = [int(r["step"]) for r in rows]
-        loss = [float(r["loss"]) for r in rows]
-        fig, ax = plt.subplots(figsize=(7, 4))
-        ax.plot(steps, loss, lw=0.8, label="train loss")
-        ax.set_xlabel("step")
-        ax.set_ylabel("loss")
+def write_history(csv_path: str | Path, rows: list[tuple[int, float, float]]) -> Path:
+    """A TrainLog-format CSV from (step, loss, lr) rows (the online trainer's history)."""
+    csv_path = Path(csv_path)
+    csv_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(csv_path, "w", newline="") as f:
+        wr = csv.DictWriter(f, fieldnames=TrainLog.FIELDS)
+        wr.writeheader()
+        for step, loss, lr in rows:
+            wr.writerow({"step": step, "loss": loss, "lr": lr})
+    return csv_path
+
+
+def plot_curve(csv_path: str | Path, png: str | Path) -> Path:
+    """Loss (log scale) and validation PCK@2px against step, from a TrainLog CSV, as a PNG (matplotlib Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path) as f:
+        rows = list(csv.DictReader(f))
+    steps = [int(r["step"]) for r in rows]
+    loss = [float(r["loss"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(steps, loss, lw=0.8, label="train loss")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    if loss and min(loss) > 0:
         ax.set_yscale("log")
-        val = [(int(r["step"]), float(r["val_pck2"])) for r in rows if r.get("val_pck2")]
-        if val:
-            ax2 = ax.twinx()
-            ax2.plot(*zip(*val), "o-", color="C1", label="val PCK@2px")
-            ax2.set_ylabel("PCK@2px")
-            ax2.set_ylim(0, 1)
-            ax2.legend(loc="lower left")
-        ax.legend(loc="upper right")
-        fig.tight_layout()
-        fig.savefig(png, dpi=100)
-        plt.close(fig)
-        return Path(png)
+    val = [(int(r["step"]), float(r["val_pck2"])) for r in rows if r.get("val_pck2")]
+    if val:
+        ax2 = ax.twinx()
+        ax2.plot(*zip(*val), "o-", color="C1", label="val PCK@2px")
+        ax2.set_ylabel("PCK@2px")
+        ax2.set_ylim(0, 1)
+        ax2.legend(loc="lower left")
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    return Path(png)
