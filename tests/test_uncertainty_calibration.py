@@ -135,7 +135,7 @@ def trained_net():
     model = TinyHeatmapNet()
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     size_hw = (SIZE // STRIDE, SIZE // STRIDE)
-    for _ in range(300):
+    for _ in range(200):
         x, uv = blob_frames(32, rng)
         target = torch.from_numpy(
             np.stack([hm.render_gaussians(u, None, size_hw, STRIDE, SIGMA_PX) for u in uv])
@@ -155,10 +155,10 @@ def split(n: int, seed: int):
 
 def test_calibrated_coverage_holds_on_another_split(trained_net):
     spec = hm.HeatmapSpec(stride=STRIDE, sigma_px=SIGMA_PX)
-    cal = fit_calibration(trained_net, split(400, seed=1), spec, t=20, seed=0)
+    cal = fit_calibration(trained_net, split(400, seed=1), spec, t=20, seed=0, chunk=20)
     assert set(cal.scales) == {"moments", "moments_paper", "explicit"}  # no logvar head
     held = split(400, seed=2)
-    arrays = [run_passes(trained_net, x, spec, 20, 10_000 + i) for i, (x, _, _) in enumerate(held)]
+    arrays = [run_passes(trained_net, x, spec, 20, 10_000 + i, chunk=20) for i, (x, _, _) in enumerate(held)]
     err = np.concatenate([a.uv - uv for a, (_, uv, _) in zip(arrays, held)])
     assert np.sqrt(np.mean(err**2)) < 0.6  # the network works (px RMS per axis)
     for method, k in cal.scales.items():

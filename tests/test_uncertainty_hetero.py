@@ -85,8 +85,8 @@ def test_log_variance_head_learns_known_heteroscedastic_noise():
         nn.Conv2d(16, 1, 1),
     )
     opt = torch.optim.Adam(head.parameters(), lr=1e-2)
-    for _ in range(600):
-        x, pred, gt, _ = noisy_frames(128, rng)
+    for _ in range(400):
+        x, pred, gt, _ = noisy_frames(96, rng)
         loss = hetero_loss(head(x), pred, gt, STRIDE)
         opt.zero_grad()
         loss.backward()

@@ -107,7 +107,15 @@ def _repeat_batch(state: object, n: int) -> object:
     """Repeat every tensor of a prefix state n times along the batch (pass-major: [pass0 batch, pass1 batch, ..])."""
     if n == 1:
         return state
-    return _map_tensors(state, lambda x: x.repeat(n, *([1] * (x.dim() - 1))))
+    return _map_tensors(state, lambda x: _repeat(x, n))
+
+
+def _repeat(x: torch.Tensor, n: int) -> torch.Tensor:
+    """x repeated n times along dim 0, keeping a channels_last layout (Tensor.repeat returns NCHW-contiguous)."""
+    y = x.repeat(n, *([1] * (x.dim() - 1)))
+    if x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+        y = y.contiguous(memory_format=torch.channels_last)
+    return y
 
 
 def _autocast(x: torch.Tensor, bf16: bool) -> contextlib.AbstractContextManager:
@@ -187,7 +195,7 @@ def mc_forward_naive(
     """Reference MC dropout: the whole network for every pass, with the same generators as mc_forward."""
 
     def body(n: int) -> object:
-        return model(x.repeat(n, *([1] * (x.dim() - 1))) if n > 1 else x)
+        return model(_repeat(x, n) if n > 1 else x)
 
     return _run_passes(model, x, t, seed, chunk, p, bf16, body)
 

@@ -155,9 +155,12 @@ def predict_keypoints(
     calibration: the checkpoint's ``calibration`` dict (or a Calibration); its scale for ``method`` multiplies the
         covariances when apply_calibration (the default). Without one the covariances are reported uncalibrated.
 
+    chunk: MC passes per suffix call (1 is fastest for full-size models on this CPU; see docs/bench/mc_dropout.md).
+        The dropout masks depend on (generator_seed, chunk), so both are recorded for reproducibility.
+
     Returns {"keypoints": [{"name", "uv", "cov", "score", "visible_pred"}], "covariance": {"method", "calibrated",
-    "scale", "tau", "t", "p", "seed"}, "timing_ms": {"nn", "cov"}} plus "samples" (float64 [t, K, 2], image px)
-    and "belief" (float32 [K, h, w]) as numpy arrays when asked for.
+    "scale", "tau", "t", "p", "seed", "chunk", "bf16", "units"}, "timing_ms": {"nn", "cov"}} plus "samples"
+    (float64 [t, K, 2], image px) and "belief" (float32 [K, h, w], heatmap cells) as numpy arrays when asked for.
     """
     if method not in C.METHODS:
         raise ValueError(f"method must be one of {C.METHODS}, got {method!r}")
@@ -210,6 +213,8 @@ def predict_keypoints(
             "t": int(t),
             "p": float(mods[0].p) if (mods and t > 1) else 0.0,
             "seed": int(generator_seed),
+            "chunk": int(chunk),
+            "bf16": bool(bf16),
             "units": "px^2, image frame",
         },
         "timing_ms": {"nn": 1e3 * (t1 - t0), "cov": 1e3 * (t2 - t1)},
