@@ -31,7 +31,7 @@ OPS: dict[str, OpInfo] = {
     "project": OpInfo("scene_server", True, 5.0),
     "seed": OpInfo("scene_server", True, 300.0, long=True),
     "solve_pnp": OpInfo("scene_server", True, 5.0),
-    "score": OpInfo("scene_server", True, 60.0),
+    "score": OpInfo("scene_server", True, 60.0, long=True),  # IoU/VSD cost up to 0.4 s per estimate
     # nn_server
     "train_frame": OpInfo("nn_server", True, 5.0),
     "train_status": OpInfo("nn_server", True, 2.0),

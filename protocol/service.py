@@ -77,12 +77,19 @@ class Service:
 
     # -------------------------------------------------------------------------------- op table
 
-    def register(self, name: str, handler: Handler, *, idempotent: bool, long: bool = False) -> None:
+    def register(self, name: str, handler: Handler, *, idempotent: bool, long: bool | None = None) -> None:
+        """Add an op. Its flags must agree with protocol.ops.OPS, the table PROTOCOL.md restates."""
         known = OPS.get(name)
         if known is None:
             raise ValueError(f"op {name!r} is not in protocol.ops.OPS; the op list is fixed")
         if known.service not in ("*", self.name):
             raise ValueError(f"op {name!r} belongs to {known.service}, not {self.name}")
+        long = known.long if long is None else long
+        if (idempotent, long) != (known.idempotent, known.long):
+            raise ValueError(
+                f"op {name!r}: idempotent={idempotent}, long={long} disagree with protocol.ops.OPS"
+                f" (idempotent={known.idempotent}, long={known.long})"
+            )
         self.ops[name] = _Op(name, handler, idempotent, long)
 
     def _ping(self, args: dict, buffers: dict) -> tuple[dict, dict]:

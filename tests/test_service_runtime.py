@@ -103,3 +103,47 @@ def test_repeated_id_is_answered_from_memory(scene_service):
         assert again.result["uptime_s"] == first.result["uptime_s"]  # the op did not run again
         fresh = c.request("info")
         assert fresh.result["uptime_s"] > first.result["uptime_s"]
+
+
+def test_ping_and_info_answer_at_once_while_a_long_op_runs_and_a_second_long_op_is_busy(
+    service_factory, tmp_path
+):
+    import threading
+
+    import trimesh
+
+    mesh_path = tmp_path / "sphere.ply"
+    trimesh.creation.icosphere(subdivisions=5, radius=0.05).export(mesh_path)
+    sp = service_factory("scene_server")
+    with Client(sp.endpoint) as c:
+        mesh_id = c.call("load_mesh", {"path": str(mesh_path), "units": "m"})[0]["mesh_id"]
+    outcome: dict = {}
+
+    def long_seed() -> None:
+        with Client(sp.endpoint) as c:
+            t0 = time.monotonic()
+            outcome["result"] = c.call(
+                "seed", {"mesh_id": mesh_id, "method": "random", "n": 12, "views": 400}, timeout_s=120
+            )[0]
+            outcome["seconds"] = time.monotonic() - t0
+
+    th = threading.Thread(target=long_seed)
+    th.start()
+    with Client(sp.endpoint) as c:
+        deadline = time.monotonic() + 10
+        while c.call("info")[0]["busy"] != "seed":  # wait until the seed is surely running
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        latencies = []
+        for _ in range(5):
+            t0 = time.monotonic()
+            assert c.ping(timeout_s=1.0)["pong"]
+            latencies.append(time.monotonic() - t0)
+        with pytest.raises(RemoteError) as e:
+            c.call("load_mesh", {"path": str(mesh_path), "units": "m"})
+        assert e.value.code == "busy" and e.value.error["retry_after_ms"] >= 50
+        busy_seen = c.call("info")[0]["busy"]
+    th.join(timeout=120)
+    assert max(latencies) < 0.25, latencies
+    assert busy_seen == "seed"  # the seed was still running after all those pings
+    assert len(outcome["result"]["keypoints"]["keypoints"]) == 12

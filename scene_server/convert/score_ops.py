@@ -256,5 +256,5 @@ def _one(m, Re, te_, Rg, tg, K, pts, faces, syms, symmetric, i, kp3d, uv_gt, kp_
 
 def register(svc: Service, state: SceneState) -> None:
     svc.register(
-        "score", lambda args, buffers: handle_score(args, buffers, state), idempotent=True, long=False
+        "score", lambda args, buffers: handle_score(args, buffers, state), idempotent=True, long=True
     )
