@@ -13,6 +13,7 @@ from nn_server import heatmaps as hm
 from nn_server.nets.common import MCDropout
 from nn_server.uncertainty.calibration import (
     Calibration,
+    calibrate_trainer,
     coverage,
     fit_calibration,
     fit_from_errors,
@@ -167,3 +168,34 @@ def test_calibrated_coverage_holds_on_another_split(trained_net):
         assert abs(coverage(d2, 1.0, k)[0] - ideal_coverage(1.0)) <= 0.05, method
         # ...and calibration mattered: uncalibrated coverage is off by more than that.
         assert abs(coverage(d2, 1.0)[0] - ideal_coverage(1.0)) > 0.05, method
+
+
+def test_calibrate_trainer_stores_what_predict_applies():
+    from nn_server.trainer import InputConfig, Sample, TrainConfig, Trainer
+    from nn_server.uncertainty.predict import predict_keypoints
+
+    torch.manual_seed(0)
+    tr = Trainer(
+        {"name": "hourglass", "num_keypoints": 2, "features": 16, "logvar_head": True},
+        InputConfig(height=64, width=64),
+        train_cfg=TrainConfig(augment=False, bf16="off", channels_last="off"),
+    )
+    rng = np.random.default_rng(0)
+    # Keypoint 1 of the first frame is self-occluded (vis 2): it must not count.
+    samples = [
+        Sample(
+            rng.integers(0, 256, (96, 128, 3), dtype=np.uint8), rng.uniform(10, 80, (2, 2)), np.array([3, 3])
+        )
+        for _ in range(8)
+    ]
+    samples[0].vis = np.array([3, 2])
+    cal = calibrate_trainer(tr, samples, t=4)
+    assert cal.n_keypoints == 15
+    assert set(tr.calibration["scales"]) == {"moments", "moments_paper", "explicit", "heteroscedastic"}
+    x = tr.input_tensor([tr.prepare(samples[0], train=False)])
+    on = predict_keypoints(tr.model, x, tr.heatmap, t=4, method="explicit", calibration=tr.calibration)
+    off = predict_keypoints(
+        tr.model, x, tr.heatmap, t=4, method="explicit", calibration=tr.calibration, apply_calibration=False
+    )
+    k = tr.calibration["scales"]["explicit"]
+    np.testing.assert_allclose(on["keypoints"][0]["cov"], k * np.array(off["keypoints"][0]["cov"]))

@@ -185,3 +185,29 @@ def fit_calibration(
         m: np.concatenate([raw_covariances(a, m, obs_var)[v] for a, v in zip(arrays, vis)]) for m in methods
     }
     return fit_from_errors(err, covs, obs_var, t)
+
+
+def calibrate_trainer(
+    trainer,
+    samples: Sequence,
+    t: int = 20,
+    methods: Sequence[str] | None = None,
+    seed: int = 0,
+    chunk: int = 1,
+    bf16: bool = False,
+) -> Calibration:
+    """Fit the calibration of a part-1 ``nn_server.trainer.Trainer`` on held-out ``Sample``s and store it.
+
+    Each sample goes through trainer.prepare(train=False) (the inference crop/resize, never ground truth) and
+    trainer.input_tensor; errors and covariances are compared in the network input frame, which gives the same
+    d**2 as the image frame (both map by the same linear transform). Only keypoints with vis = 3 inside the input
+    count. Sets trainer.calibration = Calibration.to_dict(), which the checkpoint saves and predict applies.
+    """
+    with trainer.lock:
+        frames = []
+        for s in samples:
+            prep = trainer.prepare(s, train=False)
+            frames.append((trainer.input_tensor([prep]), prep.uv, prep.visible))
+        cal = fit_calibration(trainer.model, frames, trainer.heatmap, t, methods, seed, chunk, bf16)
+        trainer.calibration = cal.to_dict()
+    return cal
