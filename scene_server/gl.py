@@ -135,7 +135,8 @@ def import_pyrender():
 
         def _gl_enable(cap):
             if cap == _prr.GL_CULL_FACE and _NO_CULL.active:
-                return None
+                # disable rather than skip: culling may still be on from an earlier (culled) frame
+                return _prr.glDisable(cap)
             return _real_enable(cap)
 
         _prr.glEnable = _gl_enable

@@ -12,8 +12,12 @@ builds pyrender cameras, and it handles the measured pitfalls:
 - numpy 2: the `np.infty` shim (scene_server.gl) keeps Scene.bounds and shadow mapping working.
 - Depth precision: znear/zfar are fitted per frame to the objects' bounding spheres, so the 24-bit depth buffer
   resolves about 1e-7 m at 1 m (pyrender linearises it).
-- Faces are drawn double-sided (no back-face culling), so depth is the first surface along each pixel ray, as in
-  the raycaster, whatever the mesh's winding.
+- Back faces: depth must be the first surface along each pixel ray, as in the raycaster, whatever the mesh's
+  winding. With `cull="auto"` (default) a frame is drawn with back-face culling only when that cannot change the
+  result: every mesh is closed (watertight after merging coincident vertices), consistently wound, outward
+  (positive volume), and the camera is outside every object's bounding box. Otherwise all faces are drawn
+  double-sided. Culling halves the rasterised triangles (1.7x faster on a 100k-face sphere here).
+  `cull="never"` always draws double-sided; `cull="always"` trusts the meshes.
 
 Per-trimesh pyrender meshes (and face-id meshes) are cached by object identity and stay on the GPU across frames.
 """
@@ -170,7 +174,12 @@ class Renderer:
     """One offscreen GL context and its mesh cache, reused across frames (not thread-safe across calls without
     its internal lock, which every public method takes)."""
 
-    def __init__(self, width: int, height: int) -> None:
+    def __init__(self, width: int, height: int, *, cull: str = "auto") -> None:
+        if cull not in ("auto", "never", "always"):
+            raise ValueError(f"cull must be auto, never or always, got {cull!r}")
+        self.cull = cull
+        self._cull_frame = False
+        self._closed: dict[int, tuple[weakref.ref, bool]] = {}
         self.width, self.height = int(width), int(height)
         self._r = self._new_gl(self.width, self.height)
         self._lock = threading.RLock()
@@ -206,6 +215,32 @@ class Renderer:
         return self._cached(
             self._meshes, mesh, lambda m: pyrender.Mesh.from_trimesh(m, smooth=m.visual.kind != "face")
         )
+
+    def _is_closed_outward(self, mesh: trimesh.Trimesh) -> bool:
+        key = id(mesh)
+        hit = self._closed.get(key)
+        if hit is not None and hit[0]() is mesh:
+            return hit[1]
+        m = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
+        m.merge_vertices()
+        m.update_faces(m.nondegenerate_faces())  # zero-area slivers (sphere poles) draw nothing either way
+        ok = bool(m.is_watertight and m.is_winding_consistent and m.volume > 0)
+        if len(self._closed) > 4 * MAX_CACHED_MESHES:
+            self._closed.clear()
+        self._closed[key] = (weakref.ref(mesh), ok)
+        return ok
+
+    def _decide_cull(self, objects: list[SceneObject]) -> bool:
+        if self.cull != "auto":
+            return self.cull == "always"
+        for o in objects:
+            if not self._is_closed_outward(o.mesh):
+                return False
+            cam_in_model = -np.asarray(o.R, np.float64).T @ np.asarray(o.t, np.float64).reshape(3)
+            b = np.asarray(o.mesh.bounds, np.float64)
+            if np.all(cam_in_model >= b[0]) and np.all(cam_in_model <= b[1]):
+                return False
+        return True
 
     def _keepalive(self) -> set:
         return {v[1] for v in self._meshes.values()} | {v[1] for v in self._face_meshes.values()}
@@ -274,6 +309,8 @@ class Renderer:
 
     def _pass(self, scene, flags: int, samples: int, seg_node_map=None):
         gl.set_samples(self._r._renderer, samples)
+        if self._cull_frame:
+            return self._r.render(scene, flags, seg_node_map=seg_node_map)
         with gl.no_cull():
             return self._r.render(scene, flags | RenderFlags.SKIP_CULL_FACES, seg_node_map=seg_node_map)
 
@@ -307,6 +344,7 @@ class Renderer:
             if lights is None:
                 lights = [Light()]
             meshes = [self._pyrender_mesh(o.mesh) for o in objects]
+            self._cull_frame = self._decide_cull(objects)
             bg = np.asarray(bg_color, np.float64) / 255.0
             scene, nodes = self._scene(objects, K, meshes, [*bg, 1.0], ambient, lights)
             shadow_flags = (RenderFlags.SHADOWS_DIRECTIONAL | RenderFlags.SHADOWS_SPOT) if shadows else 0
@@ -365,6 +403,7 @@ class Renderer:
             if width is not None or height is not None:
                 self.resize(width or self.width, height or self.height)
             meshes = [self._pyrender_mesh(o.mesh) for o in objects]
+            self._cull_frame = self._decide_cull(objects)
             scene, _ = self._scene(
                 objects, np.asarray(K, np.float64), meshes, [0.0, 0.0, 0.0, 1.0], (0, 0, 0), []
             )

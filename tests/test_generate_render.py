@@ -217,3 +217,23 @@ def test_missing_gl_names_the_packages(monkeypatch):
     monkeypatch.setattr(gl, "platform_available", lambda name: False)
     with pytest.raises(RuntimeError, match="libegl1 libegl-mesa0 libgl1-mesa-dri.*libosmesa6"):
         gl.select_platform()
+
+
+def test_back_face_culling_is_used_only_where_it_cannot_change_the_result(renderer):
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.2, 0.15, 0.1))
+    inverted = trimesh.Trimesh(box.vertices, box.faces[:, ::-1], process=False)  # inward normals
+    R, t = rot("x", 25.0) @ rot("y", 35.0), np.array([0.0, 0.0, 0.7])
+    d_box = renderer.render([SceneObject(box, R, t)], K_ASYM, rgb=False).depth
+    assert renderer._cull_frame  # closed, outward, camera outside: culled
+    d_inv = renderer.render([SceneObject(inverted, R, t)], K_ASYM, rgb=False).depth
+    assert not renderer._cull_frame  # culling would show the far side: drawn double-sided
+    never = Renderer(W, H, cull="never")
+    try:
+        d_never = never.render([SceneObject(box, R, t)], K_ASYM, rgb=False).depth
+    finally:
+        never.close()
+    assert np.array_equal(d_box, d_never)
+    # reversed winding interpolates in another vertex order: same pixels, depth equal to float32 rounding
+    assert np.array_equal(d_inv > 0, d_never > 0) and np.abs(d_inv - d_never).max() < 1e-6
