@@ -170,8 +170,10 @@ def draw_pose_overlay(
     if uv is not None:
         out = draw_keypoints(out, uv, RED, 3.0, labels, cov, sigma)
     if title:
-        cv2.putText(out, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, title, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        fs = 0.45 * float(np.clip(w / 640.0, 0.5, 2.0))  # readable on small renders and large photos alike
+        org = (4, int(6 + 22 * fs))
+        cv2.putText(out, title, org, cv2.FONT_HERSHEY_SIMPLEX, fs, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, title, org, cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
 

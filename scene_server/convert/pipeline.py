@@ -182,7 +182,7 @@ class Predictor:
     ) -> dict:
         args: dict = {"t": int(self.config.mc)}
         if self.config.cov_method:
-            args["cov_method"] = self.config.cov_method
+            args["method"] = self.config.cov_method  # the NN service's name for the covariance method
         if self.keypoints.sha256:
             args["keypoints_sha256"] = self.keypoints.sha256
         bufs: dict = {"image": Image(image, "png") if self.config.encoding == "png" else image}

@@ -1,0 +1,332 @@
+"""keyloc evaluate --model m.pt --dataset DIR --keypoints kp.json --out REPORT [--split test] [--obj-id N]
+                [--models DIR] [--targets FILE] [--pnp SPEC ...] [--mc T] [--cov-method M ...]
+
+Runs Convert (NN predict -> PnP) over every target of a BOP dataset, synthetic or real, and writes to REPORT/:
+metrics.json (every metric of the scoring library, per target and aggregated), estimates.csv (BOP results
+format, t in mm), report.md (tables laid out like the thesis's Tables 5.9 and 5.10, BOP AR, DREAM AUCs, the
+numbers behind PK-ROKED's Figs. 3 and 4), pck_at_c.png, precision_at_s.png, add_accuracy.png and
+contact_sheet.png.
+
+Comparisons take one flag: several --model files, several --pnp specs ("[ransac+]METHOD[+lm|+weighted]") or
+several --cov-method names each add runs (the cross product) to the same report. The network runs once per
+image for each (model, covariance method); the PnP variants reuse its keypoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate",
+        help="run predict over a BOP dataset and write metrics.json, estimates.csv, report.md and plots",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--model", required=True, nargs="+", help="checkpoint(s); several = one run each")
+    p.add_argument("--dataset", required=True, help="BOP / keyloc dataset folder")
+    p.add_argument("--keypoints", required=True, help="keypoint-set file the model(s) were trained on")
+    p.add_argument("--out", required=True, help="report folder (created)")
+    p.add_argument(
+        "--split", default=None, help="split folder (default: the dataset's only split, or 'test')"
+    )
+    p.add_argument(
+        "--obj-id", type=int, default=None, help="object to evaluate (default: the dataset's only one)"
+    )
+    p.add_argument(
+        "--models", default=None, help="models folder for scoring (default DIR/models_eval, else DIR/models)"
+    )
+    p.add_argument(
+        "--targets", default=None, help="BOP targets file (default: every GT instance of the object)"
+    )
+    p.add_argument("--pnp", nargs="+", default=["epnp_iterative"], help="PnP spec(s); several = one run each")
+    p.add_argument("--ransac-px", type=float, default=8.0)
+    p.add_argument("--mc", type=int, default=1, help="MC-dropout passes t (default 1)")
+    p.add_argument(
+        "--cov-method", nargs="+", default=[None], help="NN covariance method(s); several = one run each"
+    )
+    p.add_argument("--min-score", type=float, default=0.1)
+    p.add_argument("--max-targets", type=int, default=None, help="evaluate only the first N targets")
+    p.add_argument("--no-vsd", action="store_true", help="skip AR_VSD even where the dataset has depth")
+    p.add_argument("--contact", type=int, default=12, help="overlays in the contact sheet (default 12)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--scene", default=None, help="scene_server endpoint (default: start one on loopback)")
+    p.add_argument("--nn", default=None, help="nn_server endpoint (default: start one on loopback)")
+    p.set_defaults(func=run)
+
+
+def _split(root: Path, split: str | None) -> str | None:
+    if split is not None:
+        return split
+    if (root / "test").is_dir() and not (root / "manifest.json").exists():
+        return "test"
+    return None
+
+
+def load_object(dataset, obj_id: int, models_dir: Path | None, kp3d):
+    """ObjectModel for scoring: models_eval (or models) vertices in metres, diameter, symmetries, faces."""
+    import numpy as np
+    import trimesh
+
+    from scene_server.convert.evaluate import ObjectModel
+    from scene_server.convert.pose_error import model_diameter
+    from scene_server.convert.recall import Model
+    from scene_server.convert.symmetry import has_symmetries, identity_only, symmetry_transformations
+
+    root = dataset.root
+    if models_dir is None:
+        models_dir = root / "models_eval" if (root / "models_eval").is_dir() else root / "models"
+    path = models_dir / f"obj_{obj_id:06d}.ply"
+    if not path.exists():
+        raise ValueError(f"{path}: no model to score with (pass --models DIR)")
+    mesh = trimesh.load(str(path), process=False)
+    pts = np.asarray(mesh.vertices, np.float64) / 1000.0  # BOP models are in mm
+    faces = np.asarray(mesh.faces, np.int64) if hasattr(mesh, "faces") and len(mesh.faces) else None
+    info = dataset.models_info.get(str(obj_id)) or dataset.models_info.get(obj_id) or {}
+    diameter = float(info["diameter"]) / 1000.0 if "diameter" in info else model_diameter(pts)
+    syms = symmetry_transformations(info) if has_symmetries(info) else identity_only()
+    model = Model(pts=pts, diameter=diameter, syms=syms, faces=faces)
+    return ObjectModel(model, has_symmetries(info), kp3d, faces, pts if faces is not None else None)
+
+
+def build_targets(dataset, obj_id: int) -> list[dict]:
+    targets = []
+    for scene_id, im_id in dataset.frames():
+        fr = dataset.frame(scene_id, im_id)
+        n = sum(1 for inst in fr.instances if inst.obj_id == obj_id)
+        if n:
+            targets.append({"scene_id": scene_id, "im_id": im_id, "obj_id": obj_id, "inst_count": n})
+    return targets
+
+
+def gt_record_fields(frame, inst, kp3d, obj, width: int, height: int, dataset_kp_matches: bool) -> dict:
+    """GT inputs of a TargetRecord: projected keypoints, vis, bbox_obj and object area."""
+    import numpy as np
+
+    from scene_server.camera import project
+    from scene_server.control.bop_reader import bbox_of_points
+    from scene_server.convert.pose_error import silhouette_polygon
+
+    uv_gt, _ = project(kp3d, frame.K, inst.R, inst.t)
+    vis = inst.vis if (dataset_kp_matches and inst.vis is not None and len(inst.vis) == len(kp3d)) else None
+    if inst.bbox_obj is not None and inst.bbox_obj[2] > 0:
+        bbox = np.asarray(inst.bbox_obj, np.float64)
+    else:
+        uv_m, _ = project(obj.model.pts, frame.K, inst.R, inst.t)
+        bbox = np.asarray(bbox_of_points(uv_m[np.isfinite(uv_m).all(axis=1)]), np.float64)
+    if inst.px_count_all is not None and inst.px_count_all > 0:
+        area = float(inst.px_count_all)
+    elif obj.faces_for_iou is not None:
+        area = float(
+            silhouette_polygon(obj.vertices_for_iou, obj.faces_for_iou, frame.K, inst.R, inst.t).area
+        )
+    else:
+        area = float(bbox[2] * bbox[3])
+    return {"uv_gt": uv_gt, "vis": vis, "bbox_obj": bbox, "px_count_all": area}
+
+
+def run(args) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from protocol import keyloc_version
+    from protocol.client import RemoteError, ServiceTimeout
+    from scene_server.control.bop_reader import Dataset, DatasetError
+    from scene_server.convert.evaluate import (
+        Run,
+        TargetRecord,
+        aggregate,
+        scenes_from_records,
+        write_outputs,
+    )
+    from scene_server.convert.overlay import contact_sheet, draw_pose_overlay
+    from scene_server.convert.pipeline import PnPSpec, PredictConfig, Predictor, load_keypoint_set
+    from scene_server.convert.pnp import select_keypoints
+    from scene_server.convert.recall import GtInstance, load_targets
+
+    from .services import services
+
+    out = Path(args.out)
+    try:
+        specs = [PnPSpec.parse(s, args.ransac_px) for s in args.pnp]
+        keypoints = load_keypoint_set(args.keypoints)
+        root = Path(args.dataset)
+        dataset = Dataset(root, _split(root, args.split))
+        targets = load_targets(args.targets) if args.targets else None
+        obj_ids = sorted({int(t["obj_id"]) for t in targets}) if targets else dataset.obj_ids()
+        obj_id = args.obj_id
+        if obj_id is None:
+            if len(obj_ids) != 1:
+                raise ValueError(f"the dataset has objects {obj_ids}: pass --obj-id")
+            obj_id = obj_ids[0]
+        if targets is None:
+            targets = build_targets(dataset, obj_id)
+        targets = [t for t in targets if int(t["obj_id"]) == obj_id]
+        if args.max_targets:
+            targets = targets[: args.max_targets]
+        if not targets:
+            raise ValueError(f"no targets for object {obj_id}")
+        kp3d = keypoints.xyz
+        obj = load_object(dataset, obj_id, Path(args.models) if args.models else None, kp3d)
+        ds_kp = dataset.keypoints_xyz(obj_id)
+        ds_kp_matches = (
+            ds_kp is not None and ds_kp.shape == kp3d.shape and np.allclose(ds_kp, kp3d, atol=1e-9)
+        )
+    except (ValueError, DatasetError, OSError) as e:
+        print(f"keyloc evaluate: {e}", file=sys.stderr)
+        return 1
+
+    runs: list[Run] = []
+    gt_lists: dict = {}
+    overlays_src: dict = {}
+    n_jobs = len(args.model) * len(args.cov_method) * len(targets)
+    bar = tqdm(total=n_jobs, desc="evaluate", unit="target", disable=args.no_progress, file=sys.stderr)
+    try:
+        with services(args.scene, args.nn) as (scene_ep, nn_ep):
+            for model_path in args.model:
+                for cov_method in args.cov_method:
+                    config = PredictConfig(
+                        pnp=specs[0], mc=args.mc, min_score=args.min_score, cov_method=cov_method
+                    )
+                    group = []
+                    for spec in specs:
+                        label = Path(model_path).stem
+                        if len(args.cov_method) > 1 or cov_method:
+                            label += f"/{cov_method or 'default'}"
+                        label += f"/{spec}"
+                        run_cfg = {
+                            "model": str(model_path),
+                            "cov_method": cov_method,
+                            "pnp": str(spec),
+                            "mc": args.mc,
+                            "min_score": args.min_score,
+                        }
+                        group.append(Run(label, run_cfg))
+                    runs += group
+                    with Predictor(scene_ep, nn_ep, model_path, keypoints, config) as predictor:
+                        for tg in targets:
+                            frame = dataset.frame(int(tg["scene_id"]), int(tg["im_id"]))
+                            image = dataset.load_rgb(frame)
+                            h, w = image.shape[:2]
+                            insts = [i for i in frame.instances if i.obj_id == obj_id]
+                            inst = max(
+                                insts, key=lambda i: i.visib_fract if i.visib_fract is not None else 1.0
+                            )
+                            gt_lists[frame.key] = [
+                                GtInstance(
+                                    i.obj_id, i.R, i.t, i.visib_fract if i.visib_fract is not None else 1.0
+                                )
+                                for i in frame.instances
+                            ]
+                            gtf = gt_record_fields(frame, inst, kp3d, obj, w, h, ds_kp_matches)
+                            t0 = time.perf_counter()
+                            nn = predictor.nn_predict(image)
+                            t_nn = time.perf_counter() - t0
+                            kps = nn["keypoints"]
+                            uv = np.array([k["uv"] for k in kps], np.float64).reshape(-1, 2)
+                            cov = np.array([k["cov"] for k in kps], np.float64).reshape(-1, 2, 2)
+                            score = np.array([k["score"] for k in kps], np.float64)
+                            used = select_keypoints(uv, score, args.min_score, (w, h))
+                            used_mask = np.zeros(len(uv), bool)
+                            used_mask[used] = True
+                            for run_ in group:
+                                t1 = time.perf_counter()
+                                spec = PnPSpec.parse(run_.config["pnp"], args.ransac_px)
+                                pose = predictor.solve(uv, cov, frame.K, used, spec)
+                                t_pnp = time.perf_counter() - t1
+                                run_.records.append(
+                                    TargetRecord(
+                                        scene_id=frame.scene_id,
+                                        im_id=frame.im_id,
+                                        obj_id=obj_id,
+                                        gt_id=inst.gt_id,
+                                        K=frame.K,
+                                        width=w,
+                                        height=h,
+                                        R_gt=inst.R,
+                                        t_gt=inst.t,
+                                        uv_pred=uv,
+                                        cov_pred=cov,
+                                        score=score,
+                                        used=used_mask,
+                                        pose=pose,
+                                        time_s=t_nn + t_pnp,
+                                        **gtf,
+                                    )
+                                )
+                            if len(overlays_src) < 10_000:
+                                overlays_src.setdefault(frame.key, frame)
+                            bar.update(1)
+    except (RemoteError, ServiceTimeout, ValueError, RuntimeError) as e:
+        bar.close()
+        print(f"keyloc evaluate: {e}", file=sys.stderr)
+        return 1
+    bar.close()
+
+    scenes = scenes_from_records(runs[0].records, gt_lists)
+    depth_loader = None
+    if not args.no_vsd and all(f.depth_path is not None for f in overlays_src.values()):
+
+        def depth_loader(scene_id: int, im_id: int):
+            return dataset.load_depth(dataset.frame(scene_id, im_id))
+
+    objects = {obj_id: obj}
+    metrics = {
+        "format": "keyloc.evaluation",
+        "version": 1,
+        "keyloc_version": keyloc_version(),
+        "dataset": str(root),
+        "split": dataset.split,
+        "obj_ids": [obj_id],
+        "diameters_m": [obj.model.diameter],
+        "symmetric": obj.symmetric,
+        "keypoints": str(args.keypoints),
+        "keypoints_sha256": keypoints.sha256,
+        "n_targets": len(targets),
+        "targets": targets,
+        "units": {"length": "m", "angle": "deg", "pixel": "px"},
+        "runs": {},
+    }
+    for run_ in tqdm(runs, desc="score", unit="run", disable=args.no_progress, file=sys.stderr):
+        metrics["runs"][run_.label] = aggregate(run_, objects, targets, scenes, depth_loader)
+    written = write_outputs(out, metrics, runs)
+
+    # contact sheet: overlays of evenly spaced targets of the first run (GT outline cyan, estimate green)
+    recs = runs[0].records
+    pick = np.unique(np.linspace(0, len(recs) - 1, min(args.contact, len(recs))).round().astype(int))
+    mesh = (obj.vertices_for_iou, obj.faces_for_iou) if obj.faces_for_iou is not None else None
+    tiles, labels = [], []
+    for i in pick:
+        r = recs[i]
+        frame = overlays_src[(r.scene_id, r.im_id)]
+        R, t = r.Rt() if r.success else (None, None)
+        tiles.append(
+            draw_pose_overlay(
+                dataset.load_rgb(frame),
+                r.K,
+                R,
+                t,
+                mesh=mesh,
+                uv=r.uv_pred,
+                cov=r.cov_pred,
+                gt_pose=(r.R_gt, r.t_gt),
+            )
+        )
+        labels.append(f"{r.scene_id}/{r.im_id}" + ("" if r.success else " no pose"))
+    import cv2
+
+    p = out / "contact_sheet.png"
+    cv2.imwrite(str(p), contact_sheet(tiles, cols=4, tile_width=320, labels=labels)[:, :, ::-1])
+    written.append(p)
+    for w_ in written:
+        print(f"wrote {w_}")
+    a = metrics["runs"][runs[0].label]["aggregate"]
+    print(
+        f"{runs[0].label}: {a['n_success']}/{a['n_targets']} poses, ADD(-S)<0.1d {a['recall']['ad_0.1d']:.3f}, "
+        f"PCK {a['keypoints']['pck_bbox005'] if a['keypoints']['pck_bbox005'] is not None else float('nan'):.3f}"
+    )
+    return 0

@@ -1,0 +1,176 @@
+"""keyloc predict --model m.pt --image IMG --camera cam.json --keypoints kp.json --out result.json
+               [--prior FILE] [--mc T] [--pnp METHOD] [--overlay PNG] [--json]
+
+The image goes to the NN service (keypoints with covariances come back), the scene service solves PnP with the
+3D keypoints and K, and the result (CONTRACTS.md "predict result": keypoints, pose with cov6, timing_ms) is
+written to --out. --image may be a folder: every .png/.jpg/.jpeg in it is predicted, --out is then a folder
+of <stem>.json (and --overlay a folder of <stem>.png). --pnp takes "[ransac+]METHOD[+lm|+weighted]", METHOD one
+of epnp_iterative (default, DREAM: EPnP then ITERATIVE), iterative, epnp, sqpnp, p3p, ap3p, ippe, dls, upnp
+(dls and upnp run EPnP: OpenCV 5 removed them). Exit status: 0 with a pose, 2 when no pose was found (too few
+usable keypoints or a failed solve), 1 on errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "predict",
+        help="image -> keypoints with covariances -> PnP pose with a 6x6 covariance",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--model", required=True, help="checkpoint (keyloc.ckpt)")
+    p.add_argument("--image", required=True, help="image file, or a folder of images (batch)")
+    p.add_argument(
+        "--camera", required=True, help="camera file (keyloc JSON, BOP, ROS YAML, OpenCV XML/YAML)"
+    )
+    p.add_argument("--keypoints", required=True, help="keypoint-set file the model was trained on")
+    p.add_argument("--out", required=True, help="result JSON (a folder in batch mode)")
+    p.add_argument("--prior", default=None, help="prior file: {type: pose|uv|joints, ...} (CONTRACTS.md)")
+    p.add_argument("--mc", type=int, default=1, help="MC-dropout passes t (1 = deterministic; default 1)")
+    p.add_argument(
+        "--pnp", default="epnp_iterative", help="[ransac+]METHOD[+lm|+weighted] (default epnp_iterative)"
+    )
+    p.add_argument("--ransac-px", type=float, default=8.0, help="RANSAC inlier threshold in px (default 8)")
+    p.add_argument(
+        "--min-score", type=float, default=0.1, help="drop keypoints scoring below this (default 0.1)"
+    )
+    p.add_argument(
+        "--cov-method", default=None, help="NN covariance method (moments, moments_paper, explicit, ...)"
+    )
+    p.add_argument("--overlay", default=None, help="write the overlay PNG here (a folder in batch mode)")
+    p.add_argument("--sigma", type=float, default=2.0, help="uncertainty ellipses at this Mahalanobis radius")
+    p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
+    p.add_argument("--scene", default=None, help="scene_server endpoint (default: start one on loopback)")
+    p.add_argument("--nn", default=None, help="nn_server endpoint (default: start one on loopback)")
+    p.set_defaults(func=run)
+
+
+def read_image(path: Path):
+    """uint8 HxWx3 RGB and the decode time in ms."""
+    import cv2
+    import numpy as np
+
+    t0 = time.perf_counter()
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{path}: not a readable image")
+    rgb = np.ascontiguousarray(bgr[:, :, ::-1])
+    return rgb, 1e3 * (time.perf_counter() - t0)
+
+
+def load_mesh_for_overlay(keypoints):
+    """(vertices m, faces) of the keypoint set's mesh, or None when the file is not there."""
+    if keypoints.mesh_path is None or not Path(keypoints.mesh_path).exists():
+        return None
+    from scene_server.mesh import load_mesh
+
+    units = "mm" if abs(keypoints.scale_to_m - 0.001) < 1e-12 else "m"
+    m = load_mesh(keypoints.mesh_path, units=units).mesh
+    return m.vertices, m.faces
+
+
+def write_overlay(path: Path, image, result: dict, camera, mesh, sigma: float) -> None:
+    import cv2
+    import numpy as np
+
+    from scene_server.camera import undistort_image
+    from scene_server.convert.overlay import draw_pose_overlay
+
+    if result.get("image_frame") == "undistorted":
+        image = undistort_image(image, camera)
+    kps = result["keypoints"]
+    uv = np.array([k["uv"] for k in kps], np.float64).reshape(-1, 2)
+    cov = np.array([k["cov"] for k in kps], np.float64).reshape(-1, 2, 2)
+    pose = result["pose"]
+    R = np.asarray(pose["R"]) if pose.get("success") else None
+    t = np.asarray(pose["t"]) if pose.get("success") else None
+    if pose.get("success"):
+        title = (
+            f"{pose['method']}  reproj {pose['reproj_err_px']:.2f} px  {len(pose['inliers'])}/{len(kps)} kp"
+        )
+    else:
+        title = "no pose: " + "; ".join(pose.get("notes") or ["PnP failed"])
+    img = draw_pose_overlay(image, camera.K, R, t, mesh=mesh, uv=uv, cov=cov, sigma=sigma, title=title)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img[:, :, ::-1])
+
+
+def _images(path: Path) -> list[Path]:
+    if path.is_dir():
+        return sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    return [path]
+
+
+def run(args) -> int:
+    from protocol.client import RemoteError, ServiceTimeout
+    from scene_server.camera import CameraFileError, load_camera
+    from scene_server.convert.pipeline import PnPSpec, PredictConfig, Predictor, load_keypoint_set, load_prior
+
+    from .services import services
+
+    try:
+        spec = PnPSpec.parse(args.pnp, args.ransac_px)
+        keypoints = load_keypoint_set(args.keypoints)
+        camera = load_camera(args.camera)
+    except (ValueError, CameraFileError) as e:
+        print(f"keyloc predict: {e}", file=sys.stderr)
+        return 1
+    image_path = Path(args.image)
+    if not image_path.exists():
+        print(f"keyloc predict: {image_path}: no such file or folder", file=sys.stderr)
+        return 1
+    images = _images(image_path)
+    batch = image_path.is_dir()
+    if not images:
+        print(f"keyloc predict: {image_path}: no images", file=sys.stderr)
+        return 1
+    out = Path(args.out)
+    prior_uv = prior_valid = None
+    if args.prior:
+        try:
+            prior_uv, prior_valid = load_prior(args.prior, keypoints, camera.K)
+        except (ValueError, KeyError, json.JSONDecodeError) as e:
+            print(f"keyloc predict: prior: {e}", file=sys.stderr)
+            return 1
+    config = PredictConfig(pnp=spec, mc=args.mc, min_score=args.min_score, cov_method=args.cov_method)
+    mesh = load_mesh_for_overlay(keypoints) if args.overlay else None
+    status = 0
+    written: list[str] = []
+    try:
+        with (
+            services(args.scene, args.nn) as (scene_ep, nn_ep),
+            Predictor(scene_ep, nn_ep, args.model, keypoints, config) as predictor,
+        ):
+            for img_path in images:
+                image, decode_ms = read_image(img_path)
+                result = predictor.predict(image, camera, prior_uv, prior_valid, decode_ms=decode_ms)
+                result["image"] = str(img_path)
+                res_path = out / f"{img_path.stem}.json" if batch else out
+                res_path.parent.mkdir(parents=True, exist_ok=True)
+                res_path.write_text(json.dumps(result, indent=1))
+                written.append(str(res_path))
+                if args.overlay:
+                    ov = Path(args.overlay) / f"{img_path.stem}.png" if batch else Path(args.overlay)
+                    write_overlay(ov, image, result, camera, mesh, args.sigma)
+                    written.append(str(ov))
+                if not result["pose"].get("success"):
+                    status = 2
+                if args.json:
+                    print(json.dumps(result))
+    except (RemoteError, ServiceTimeout, ValueError, RuntimeError) as e:
+        print(f"keyloc predict: {e}", file=sys.stderr)
+        return 1
+    stream = sys.stderr if args.json else sys.stdout
+    for w in written:
+        print(f"wrote {w}", file=stream)
+    return status

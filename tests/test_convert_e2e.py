@@ -1,0 +1,210 @@
+"""End to end through real services: `keyloc predict --json` and `keyloc evaluate` on a tiny trained model and a
+small rendered dataset, and `keyloc predict` on the real LINEMOD cat photo."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torchvision.models  # noqa: F401  before any EGL context: importing it (triton) after one segfaults
+import trimesh
+
+from scene_server.convert import pose_error as pe
+from scene_server.convert.bop_csv import read_bop_csv
+from scene_server.convert.pnp import solve_pnp
+from scene_server.convert.recall import Model, average_recall, load_bop_scene
+from scene_server.convert.symmetry import identity_only
+from tests.conftest import REPO
+
+CAM = {"K": [[140.0, 0.0, 63.5], [0.0, 140.0, 47.5], [0.0, 0.0, 1.0]], "width": 128, "height": 96}
+
+
+def _keyloc(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "clients.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=timeout,
+    )
+
+
+def _asymmetric_object() -> trimesh.Trimesh:
+    a = trimesh.creation.box(extents=(0.06, 0.04, 0.03))
+    b = trimesh.creation.box(extents=(0.02, 0.05, 0.05))
+    b.apply_translation((0.035, 0.01, 0.01))
+    m = trimesh.util.concatenate([a, b])
+    colors = np.where(m.vertices[:, :1] > 0.02, [[200, 60, 40, 255]], [[60, 140, 210, 255]]).astype(np.uint8)
+    m.visual = trimesh.visual.ColorVisuals(m, vertex_colors=colors)
+    return m
+
+
+def _keypoint_file(path: Path, mesh_path: Path, xyz: np.ndarray, units: str, source: str) -> Path:
+    from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef, save_keypoints
+    from scene_server.mesh import load_mesh
+
+    lm = load_mesh(mesh_path, units)
+    kps = [Keypoint(f"kp{i:02d}", [float(c) for c in p], None, source) for i, p in enumerate(xyz)]
+    return save_keypoints(KeypointSet(MeshRef(str(mesh_path), lm.sha256, lm.scale_to_m), kps), path)
+
+
+def _train_tiny(dataset: Path, split: str, kp_path: Path, out: Path, steps: int, hw=(96, 128)) -> Path:
+    """A 16-feature, depth-2 hourglass trained for a few steps on the dataset's frames (in-process trainer)."""
+    import torch
+
+    from nn_server.trainer import InputConfig, Sample, TrainConfig, Trainer
+    from scene_server.control.bop_reader import Dataset
+    from scene_server.generate.keypoints_file import load_keypoints
+
+    torch.set_num_threads(1)
+    ks = load_keypoints(kp_path)
+    ds = Dataset(dataset, split)
+    samples = [Sample(ds.load_rgb(f), f.instances[0].uv, f.instances[0].vis) for f in ds]
+    tr = Trainer(
+        {"name": "hourglass", "num_keypoints": len(ks.names), "features": 16, "depth": 2},
+        InputConfig(height=hw[0], width=hw[1]),
+        None,
+        TrainConfig(batch_size=len(samples), lr=1e-3, augment=False, bf16="off", channels_last="off"),
+        ks.sha256,
+        ks.names,
+    )
+    for _ in range(steps):
+        tr.train_on(samples)
+    return tr.save(out)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from scene_server.control.generate import generate
+    from scene_server.control.randomize import RandomizationConfig
+
+    tmp = tmp_path_factory.mktemp("convert_e2e")
+    mesh_path = tmp / "object.ply"
+    mesh = _asymmetric_object()
+    mesh.export(mesh_path)
+    xyz, _ = trimesh.sample.sample_surface(mesh, 8, seed=1)
+    kp = _keypoint_file(tmp / "kp.json", mesh_path, np.asarray(xyz), "m", "random")
+    K = np.array(CAM["K"])
+    cfg = RandomizationConfig(width=128, height=96, fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
+    generate(mesh_path, kp, 6, tmp / "ds", seed=0, config=cfg, units="m", split="test", progress=False)
+    model = _train_tiny(tmp / "ds", "test", kp, tmp / "model.pt", steps=20)
+    (tmp / "cam.json").write_text(json.dumps(CAM))
+    return {"dir": tmp, "kp": kp, "model": model, "ds": tmp / "ds", "cam": tmp / "cam.json"}
+
+
+def test_predict_json_writes_the_contract_result_and_an_overlay(tiny, scene_service, nn_service):
+    tmp = tiny["dir"]
+    image = sorted((tiny["ds"] / "test" / "000000" / "rgb").glob("*.png"))[0]
+    out = _keyloc(
+        "predict", "--model", str(tiny["model"]), "--image", str(image), "--camera", str(tiny["cam"]),
+        "--keypoints", str(tiny["kp"]), "--out", str(tmp / "result.json"), "--overlay", str(tmp / "overlay.png"),
+        "--min-score", "0", "--json", "--scene", scene_service, "--nn", nn_service,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout)
+    assert result == json.loads((tmp / "result.json").read_text())
+    assert len(result["keypoints"]) == 8
+    for k in result["keypoints"]:
+        assert {"name", "uv", "cov", "score", "visible_pred"} <= set(k)
+        assert np.asarray(k["cov"]).shape == (2, 2)
+    pose = result["pose"]
+    assert pose["frame"] == "T_cam_model" and pose["method"] == "epnp_iterative" and pose["success"]
+    assert np.asarray(pose["R"]).shape == (3, 3) and len(pose["t"]) == 3
+    assert np.asarray(pose["cov6"]).shape == (6, 6) and isinstance(pose["reproj_err_px"], float)
+    assert set(result["timing_ms"]) >= {"decode", "nn", "pnp", "total"}
+    assert result["timing_ms"]["total"] >= result["timing_ms"]["nn"] + result["timing_ms"]["pnp"]
+    # the pose is the PnP of the returned keypoints: solve them here and compare
+    uv = np.array([k["uv"] for k in result["keypoints"]])
+    cov = np.array([k["cov"] for k in result["keypoints"]])
+    from scene_server.generate.keypoints_file import load_keypoints
+
+    ref = solve_pnp(load_keypoints(tiny["kp"]).xyz, uv, np.array(CAM["K"]), cov=cov)
+    np.testing.assert_allclose(pose["R"], ref.R, atol=1e-9)
+    np.testing.assert_allclose(pose["t"], ref.t, atol=1e-9)
+    np.testing.assert_allclose(pose["cov6"], ref.cov6, rtol=1e-6, atol=1e-15)
+    ov = cv2.imread(str(tmp / "overlay.png"))
+    assert ov is not None and ov.shape == (96, 128, 3)
+
+
+def test_evaluate_writes_every_artefact_and_its_figures_match_the_library(tiny, scene_service, nn_service):
+    rep = tiny["dir"] / "report"
+    out = _keyloc(
+        "evaluate", "--model", str(tiny["model"]), "--dataset", str(tiny["ds"]), "--keypoints", str(tiny["kp"]),
+        "--out", str(rep), "--split", "test", "--min-score", "0", "--pnp", "epnp_iterative", "ransac+sqpnp",
+        "--no-progress", "--scene", scene_service, "--nn", nn_service,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    for name in ("metrics.json", "estimates.csv", "report.md", "pck_at_c.png", "precision_at_s.png",
+                 "add_accuracy.png", "contact_sheet.png"):  # fmt: skip
+        assert (rep / name).stat().st_size > 0, name
+    metrics = json.loads((rep / "metrics.json").read_text())
+    assert len(metrics["runs"]) == 2 and metrics["n_targets"] == 6
+    run = metrics["runs"]["model/epnp_iterative"]
+    ests = read_bop_csv(rep / "estimates.csv")
+    assert len(ests) == run["aggregate"]["n_success"] > 0
+    # score the CSV's estimates here, with the scoring library, against the dataset's GT
+    scene = load_bop_scene(tiny["ds"] / "test" / "000000", 128, 96)
+    mesh = trimesh.load(str(tiny["ds"] / "models" / "obj_000001.ply"), process=False)
+    pts = np.asarray(mesh.vertices) / 1000.0
+    info = json.loads((tiny["ds"] / "models" / "models_info.json").read_text())["1"]
+    model = Model(pts, info["diameter"] / 1000.0, identity_only(), np.asarray(mesh.faces))
+    per = {(m["scene_id"], m["im_id"]): m for m in run["per_target"]}
+    adds = []
+    for e in ests:
+        g = scene.gt[e.im_id][0]
+        m = per[(e.scene_id, e.im_id)]
+        adds.append(pe.add(e.R, e.t, g.R, g.t, pts))
+        assert m["add_m"] == pytest.approx(adds[-1], rel=1e-9)
+        assert m["re_deg"] == pytest.approx(pe.re(e.R, g.R), rel=1e-9, abs=1e-9)
+        assert m["mssd_m"] == pytest.approx(pe.mssd(e.R, e.t, g.R, g.t, pts, identity_only()), rel=1e-9)
+    assert run["aggregate"]["errors"]["add_m"]["mean"] == pytest.approx(np.mean(adds), rel=1e-9)
+    targets = metrics["targets"]
+    ar = average_recall(ests, targets, {0: scene}, {1: model})
+    assert run["aggregate"]["bop19"]["ar_mssd"] == pytest.approx(ar["ar_mssd"], abs=1e-12)
+    assert run["aggregate"]["bop19"]["ar_mspd"] == pytest.approx(ar["ar_mspd"], abs=1e-12)
+    assert "ar_vsd" in run["aggregate"]["bop19"]  # the rendered dataset has depth
+    report = (rep / "report.md").read_text()
+    assert "model/epnp_iterative" in report and "model/ransac+sqpnp" in report
+
+
+PVNET_C = np.array(
+    [-0.0002315, 0.0020155, 0.0132825]
+)  # PVNet cat frame -> BOP obj_000006 frame (PROVENANCE.md)
+LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
+
+
+def test_predict_on_the_real_linemod_cat_photo_writes_its_overlay(
+    shared_data, tmp_path, scene_service, nn_service
+):
+    from scene_server.control.generate import generate
+    from scene_server.control.randomize import RandomizationConfig
+
+    demo = shared_data / "pvnet_cat_demo"
+    mesh_path = shared_data / "lmo_bop_subset" / "models" / "obj_000006.ply"
+    if not (demo / "cat.jpg").exists() or not mesh_path.exists():
+        pytest.skip("pvnet_cat_demo or the LM-O cat model is absent")
+    xyz = np.loadtxt(demo / "cat_points_3d.txt")[:8] - PVNET_C  # 8 FPS surface keypoints, BOP model frame (m)
+    kp = _keypoint_file(tmp_path / "cat_kp.json", mesh_path, xyz, "mm", "imported")
+    cfg = RandomizationConfig(width=160, height=120, fx=143.1, fy=143.4, cx=81.3, cy=60.5)
+    generate(
+        mesh_path, kp, 3, tmp_path / "cat_ds", seed=0, config=cfg, units="mm", split="test", progress=False
+    )
+    model = _train_tiny(tmp_path / "cat_ds", "test", kp, tmp_path / "cat.pt", steps=5, hw=(96, 128))
+    (tmp_path / "cam.json").write_text(json.dumps({"K": LINEMOD_K, "width": 640, "height": 480}))
+    out = _keyloc(
+        "predict", "--model", str(model), "--image", str(demo / "cat.jpg"), "--camera", str(tmp_path / "cam.json"),
+        "--keypoints", str(kp), "--out", str(tmp_path / "cat.json"), "--overlay", str(tmp_path / "cat_overlay.png"),
+        "--min-score", "0", "--scene", scene_service, "--nn", nn_service,
+    )  # fmt: skip
+    assert out.returncode in (0, 2), out.stderr[-3000:]  # 2 = ran, no pose (a 5-step model need not find one)
+    result = json.loads((tmp_path / "cat.json").read_text())
+    assert len(result["keypoints"]) == 8 and result["image_size"] == [640, 480]
+    ov = cv2.imread(str(tmp_path / "cat_overlay.png"))
+    assert ov is not None and ov.shape == (480, 640, 3)
+    photo = cv2.imread(str(demo / "cat.jpg"))
+    assert (ov != photo).any()  # something was drawn
