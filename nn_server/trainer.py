@@ -225,6 +225,7 @@ class Trainer:
         if self.channels_last:
             self.model.to(memory_format=torch.channels_last)
         self.bf16 = tc.bf16 == "on" or (tc.bf16 == "auto" and bf16_supported(self.device))
+        self.train_module: torch.nn.Module = self.model  # DistributedDataParallel(model) under torchrun
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         self.step_count = 0
         self.calibration: dict = {}
@@ -384,7 +385,7 @@ class Trainer:
             for g in self.optimizer.param_groups:
                 g["lr"] = lr
             with self._autocast():
-                out = self.model(batch["x"])
+                out = self.train_module(batch["x"])
             loss = self.loss(out, batch)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at step {self.step_count}")

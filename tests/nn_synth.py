@@ -61,6 +61,9 @@ def write_dataset(root: Path, samples: list[Sample], split: str = "train", f_px:
                 "bbox_obj": [x0, y0, x1 - x0, y1 - y0],
                 "bbox_visib": [x0, y0, x1 - x0, y1 - y0],
                 "visib_fract": 1.0,
+                "px_count_all": 100,
+                "px_count_valid": 100,
+                "px_count_visib": 100,
             }
         ]
         kp[str(i)] = [

@@ -130,28 +130,34 @@ def register_model(name: str, config_cls: type) -> Callable:
     return deco
 
 
+# name -> module (imported on first use only: torchvision's model zoo costs seconds to import)
+_MODULE_OF = {
+    "hourglass": "hourglass",
+    "filtering": "filtering",
+    "resnet_reg": "resnet_reg",
+    "roked": "roked",
+    "dream": "dream",
+}
+
+
 def model_names() -> list[str]:
-    _import_all()
-    return sorted(_REGISTRY)
+    return sorted(_MODULE_OF)
 
 
-_MODULES = ("hourglass", "filtering", "resnet_reg", "roked", "dream")
-
-
-def _import_all() -> None:
-    # Importing the modules runs their @register_model decorators.
+def _import_model(name: str) -> None:
+    # Importing the module runs its @register_model decorator.
     import importlib
 
-    for m in _MODULES:
-        importlib.import_module(f"{__package__}.{m}")
+    if name not in _REGISTRY and name in _MODULE_OF:
+        importlib.import_module(f"{__package__}.{_MODULE_OF[name]}")
 
 
 def config_from_dict(d: dict) -> Any:
     """The config dataclass for d["name"], with unknown fields rejected (ValueError names them)."""
-    _import_all()
     if not isinstance(d, dict) or "name" not in d:
         raise ValueError("model config must be a dict with a 'name'")
     name = d["name"]
+    _import_model(name)
     if name not in _REGISTRY:
         raise ValueError(f"unknown model {name!r}; known: {sorted(_REGISTRY)}")
     cfg_cls = _REGISTRY[name][0]
@@ -175,7 +181,7 @@ def config_to_dict(cfg: Any) -> dict:
 def build_model(config: dict | Any) -> nn.Module:
     """Build a network from a config dict ({"name": "hourglass", "num_keypoints": 8, ...}) or dataclass."""
     cfg = config_from_dict(config) if isinstance(config, dict) else config
-    _import_all()
+    _import_model(cfg.name)
     return _REGISTRY[cfg.name][1](cfg)
 
 

@@ -1,0 +1,164 @@
+"""`keyloc train --dataset DIR --out model.ckpt [--steps S | --minutes M] [--resume]`: offline training.
+
+In-process (no service needed). Writes the checkpoint (--out, atomically, every --ckpt-every steps and at the
+end), a CSV log (<out>.csv) and a loss/PCK curve (<out>.png). --resume continues from --out: weights, optimizer,
+step and every RNG come back, and the batches are a function of the step, so in deterministic mode the losses
+continue exactly as if the run had not stopped. Under torchrun it trains with DDP (nn_server/distributed.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train a keypoint network offline on a keyloc/BOP dataset")
+    _add_args(p)
+    p.set_defaults(func=run)
+
+
+def _add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", required=True, help="keyloc or BOP dataset folder")
+    p.add_argument("--out", required=True, help="checkpoint to write (keyloc.ckpt format)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--steps", type=int, help="train until this global step (default 1000)")
+    g.add_argument("--minutes", type=float, help="train for this many minutes")
+    p.add_argument("--resume", action="store_true", help="continue from --out if it exists")
+    p.add_argument("--split", default=None, help="dataset split folder (default: the only one)")
+    p.add_argument("--obj-id", type=int, default=None)
+    p.add_argument(
+        "--keypoints", default=None, help="keypoint set file (default DIR/keypoints/obj_%%06d.json)"
+    )
+    p.add_argument("--model", default="hourglass", help="hourglass | filtering | resnet_reg | roked | dream")
+    p.add_argument("--model-config", default="{}", help="JSON overrides of the model config")
+    p.add_argument("--input", default="256x256", help="network input HxW")
+    p.add_argument("--mode", default="full", choices=("full", "crop"))
+    p.add_argument("--crop-pad", type=float, default=0.15)
+    p.add_argument("--normalize", action="store_true", help="ImageNet mean/std input normalisation")
+    p.add_argument("--sigma-px", type=float, default=None, help="heatmap Gaussian sigma in input px")
+    p.add_argument(
+        "--train-config", default="{}", help="JSON overrides of TrainConfig (nn_server/trainer.py)"
+    )
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=2.5e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--deterministic", action="store_true", help="bit-reproducible CPU training")
+    p.add_argument("--bf16", default="auto", choices=("auto", "on", "off"))
+    p.add_argument("--val-fraction", type=float, default=0.1)
+    p.add_argument("--val-every", type=int, default=200)
+    p.add_argument("--ckpt-every", type=int, default=100)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from nn_server import distributed as D
+    from nn_server.dataset import DatasetSamples, index_dataset
+    from nn_server.heatmaps import HeatmapSpec
+    from nn_server.trainer import InputConfig, TrainConfig, Trainer, TrainLog
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    info = D.init_distributed()
+    out = Path(args.out)
+    refs, kset, obj_id = index_dataset(args.dataset, args.split, args.obj_id, args.keypoints)
+    # validation split: a fixed, seed-determined subset, the same on every rank and after a resume
+    order = np.random.default_rng(12345 + args.seed).permutation(len(refs))
+    n_val = int(round(args.val_fraction * len(refs))) if len(refs) >= 10 else 0
+    val_refs = [refs[i] for i in sorted(order[:n_val])]
+    train_refs = [refs[i] for i in sorted(order[n_val:])]
+    train_set, val_set = DatasetSamples(train_refs), DatasetSamples(val_refs)
+
+    if args.resume and out.exists():
+        trainer = Trainer.from_checkpoint(out)
+        resumed_from = trainer.step_count
+    else:
+        h, w = (int(v) for v in args.input.lower().split("x"))
+        mc = {"name": args.model, "num_keypoints": len(train_refs[0].uv), **json.loads(args.model_config)}
+        tc = {
+            "batch_size": args.batch,
+            "lr": args.lr,
+            "seed": args.seed,
+            "augment": not args.no_augment,
+            "deterministic": args.deterministic,
+            "bf16": args.bf16,
+            **json.loads(args.train_config),
+        }
+        if args.steps:
+            tc.setdefault("total_steps", args.steps)
+        inp = InputConfig(h, w, args.mode, args.crop_pad, args.normalize)
+        spec = None
+        if args.sigma_px:
+            from nn_server.nets.common import build_model
+
+            spec = HeatmapSpec(build_model(mc).stride, args.sigma_px)
+        trainer = Trainer(
+            mc,
+            inp,
+            spec,
+            TrainConfig.from_dict(tc),
+            kset.sha256 if kset else "",
+            kset.names if kset else None,
+        )
+        resumed_from = None
+    D.wrap_ddp(trainer, info)
+    bs = trainer.train_cfg.batch_size
+    sharder = D.StepSharder(len(train_set), bs, info, seed=trainer.train_cfg.seed)
+    log = TrainLog(out.with_suffix(".csv"), resume_step=resumed_from) if info.is_main else None
+    target = args.steps if args.steps else (None if args.minutes else 1000)
+    deadline = time.monotonic() + 60 * args.minutes if args.minutes else None
+    if info.is_main:
+        print(
+            f"train: {len(train_set)} train / {len(val_set)} val samples of object {obj_id}, "
+            f"model {trainer.model_cfg.name} ({'pretrained' if getattr(trainer.model_cfg, 'pretrained', False) else 'random init'}), "
+            f"device {trainer.device}, bf16 {trainer.bf16}, world {info.world_size}, from step {trainer.step_count}",
+            flush=True,
+        )
+    t0 = time.perf_counter()
+    while True:
+        if target is not None and trainer.step_count >= target:
+            break
+        if deadline is not None and time.monotonic() >= deadline:
+            break
+        idx = sharder.indices(trainer.step_count)
+        r = trainer.train_on([train_set[i] for i in idx])
+        step = r["step"]
+        loss = D.all_reduce_mean(r["loss"], info)
+        row = {
+            "step": step,
+            "loss": repr(loss),
+            "lr": r["lr"],
+            "elapsed_s": round(time.perf_counter() - t0, 3),
+        }
+        if val_set and args.val_every and step % args.val_every == 0 and info.is_main:
+            v = trainer.evaluate(list(val_set))
+            trainer.metrics = {"step": step, **v}
+            row.update(val_pck2=v["pck@2px"], val_pck5=v["pck@5px"], val_mean_err_px=v["mean_err_px"])
+            print(f"step {step}: loss {loss:.4g}, val PCK@2px {v['pck@2px']:.3f}", flush=True)
+        if log is not None:
+            log.write(row)
+        if info.is_main and args.ckpt_every and step % args.ckpt_every == 0:
+            trainer.save(out)
+    if info.is_main:
+        trainer.save(out)
+        png = log.plot(out.with_suffix(".png"))
+        print(f"wrote {out} (step {trainer.step_count}), {log.path}, {png}")
+    D.cleanup(info)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="keyloc train")
+    _add_args(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
