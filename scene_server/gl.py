@@ -180,6 +180,11 @@ def _configure_main_framebuffer(self) -> None:
     key = (self.viewport_width, self.viewport_height, samples)
     cache = self.__dict__.setdefault("_keyloc_fbs", {})
     if key not in cache:
+        if len(cache) >= 6:  # many sizes over time: free the framebuffers of the other sizes
+            for fb, cb, db, fb_ms, cb_ms, db_ms in cache.values():
+                GL.glDeleteFramebuffers(2, [fb, fb_ms])
+                GL.glDeleteRenderbuffers(4, [cb, db, cb_ms, db_ms])
+            cache.clear()
         w, h = self.viewport_width, self.viewport_height
         cb, db, cb_ms, db_ms = GL.glGenRenderbuffers(4)
         GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, cb)

@@ -199,3 +199,19 @@ def test_lmo_models_load_in_millimetres_with_the_models_info_diameter(shared_dat
         assert lm.diameter * 1000 == pytest.approx(info[str(obj_id)]["diameter"], abs=0.01)
         sym = [w for w in lm.warnings if "symmetr" in w]
         assert bool(sym) == (obj_id == 10)  # eggbox declares a discrete symmetry
+
+
+def test_bop_style_ply_with_a_texture_file_loads_textured(tmp_path):
+    """BOP textured models: `comment TextureFile`, per-vertex texture_u/texture_v, millimetres."""
+    from PIL import Image
+
+    Image.fromarray(np.full((8, 8, 3), (200, 30, 30), np.uint8)).save(tmp_path / "tex.png")
+    (tmp_path / "obj_000001.ply").write_text(
+        "ply\nformat ascii 1.0\ncomment TextureFile tex.png\nelement vertex 3\n"
+        "property float x\nproperty float y\nproperty float z\nproperty float texture_u\nproperty float texture_v\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 0 0 0 0\n50 0 0 1 0\n0 50 0 0 1\n3 0 1 2\n"
+    )
+    lm = load_mesh(tmp_path / "obj_000001.ply")
+    assert lm.textured and lm.units_chosen == "mm"
+    np.testing.assert_allclose(lm.mesh.vertices[1], [0.05, 0.0, 0.0])
