@@ -49,6 +49,12 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--overlay", default=None, help="write the overlay PNG here (a folder in batch mode)")
     p.add_argument("--sigma", type=float, default=2.0, help="uncertainty ellipses at this Mahalanobis radius")
+    p.add_argument(
+        "--image-encoding",
+        choices=("raw", "png", "jpeg"),
+        default="raw",
+        help="how the image travels to the NN service (raw: fastest on loopback; png: lossless, smaller)",
+    )
     p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
     p.add_argument("--scene", default=None, help="scene_server endpoint (default: start one on loopback)")
     p.add_argument("--nn", default=None, help="nn_server endpoint (default: start one on loopback)")
@@ -142,7 +148,13 @@ def run(args) -> int:
         except (ValueError, KeyError, json.JSONDecodeError) as e:
             print(f"keyloc predict: prior: {e}", file=sys.stderr)
             return 1
-    config = PredictConfig(pnp=spec, mc=args.mc, min_score=args.min_score, cov_method=args.cov_method)
+    config = PredictConfig(
+        pnp=spec,
+        mc=args.mc,
+        min_score=args.min_score,
+        cov_method=args.cov_method,
+        encoding=args.image_encoding,
+    )
     mesh = load_mesh_for_overlay(keypoints) if args.overlay else None
     status = 0
     written: list[str] = []

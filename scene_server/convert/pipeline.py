@@ -144,7 +144,9 @@ class PredictConfig:
     mc: int = 1  # MC-dropout passes t (1 = deterministic)
     min_score: float = DEFAULT_MIN_SCORE
     cov_method: str | None = None  # NN covariance method; None = the NN service's default
-    encoding: str = "png"  # how the image travels: "png" (lossless) or "raw"
+    # How the image travels to the NN service. "raw" (default): 0.9 MB for 640x480 on loopback, measured ~65 ms
+    # cheaper per call here than "png" (lossless, smaller; for remote links). See bench/predict.py.
+    encoding: str = "raw"
 
 
 class Predictor:
@@ -185,7 +187,10 @@ class Predictor:
             args["method"] = self.config.cov_method  # the NN service's name for the covariance method
         if self.keypoints.sha256:
             args["keypoints_sha256"] = self.keypoints.sha256
-        bufs: dict = {"image": Image(image, "png") if self.config.encoding == "png" else image}
+        if self.config.encoding not in ("raw", "png", "jpeg"):
+            raise ValueError(f"image encoding must be raw, png or jpeg, got {self.config.encoding!r}")
+        img = np.ascontiguousarray(image)
+        bufs: dict = {"image": img if self.config.encoding == "raw" else Image(img, self.config.encoding)}
         if prior_uv is not None:
             bufs["prior_uv"] = np.ascontiguousarray(prior_uv, dtype=np.float64)
             bufs["prior_valid"] = np.ascontiguousarray(
