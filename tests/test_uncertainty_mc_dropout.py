@@ -106,3 +106,17 @@ def test_model_without_dropout_is_refused():
 
     with pytest.raises(ValueError, match="MCDropout"):
         mc_forward(NoDrop(), torch.zeros(1, 1, 4, 4), t=2)
+
+
+def test_shared_trunk_equals_naive_with_several_dropout_layers():
+    # ROKED has MCDropout on the encoder output and in the decoder: one generator per pass feeds both, in order.
+    from nn_server.nets.common import build_model
+
+    torch.manual_seed(0)
+    model = build_model({"name": "roked", "num_keypoints": 3}).eval()
+    assert len(mc_modules(model)) >= 2
+    x = torch.rand(1, model.in_channels, 64, 64)
+    a = mc_forward(model, x, t=3, seed=5)
+    b = mc_forward_naive(model, x, t=3, seed=5)
+    assert (a.heatmaps - b.heatmaps).abs().max().item() <= 1e-5
+    assert (a.heatmaps[1] - a.heatmaps[0]).abs().max().item() > 1e-3
