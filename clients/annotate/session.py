@@ -42,6 +42,15 @@ from .view import OrbitView
 log = logging.getLogger("keyloc.annotate")
 
 SEEDERS = ("random", "fps", "orb", "sift", "surf")
+# the point sources a seeder run can give (detectors are topped up with fps; surf falls back to doh)
+SEEDER_SOURCES = {
+    "random": {"random"},
+    "fps": {"fps"},
+    "orb": {"orb", "fps"},
+    "sift": {"sift", "fps"},
+    "surf": {"surf", "doh", "fps"},
+    "imported": {"imported"},
+}
 MAX_UNDO = 200
 MAX_NAME_CHARS = 64
 MAX_KEYPOINTS = 1000
@@ -439,7 +448,7 @@ class Session:
             raise UserError("Nothing to save: place or seed at least one keypoint first.")
         sources = {p.source for p in self.points}
         seeder = None
-        if self.seeder and self.seeder.get("method") in sources:
+        if self.seeder and sources & SEEDER_SOURCES.get(self.seeder.get("method"), set()):
             seeder = Seeder(
                 **{k: self.seeder.get(k) for k in ("method", "seed", "n", "views", "min_spacing_m")}
             )
