@@ -79,6 +79,7 @@ class InputConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     lr: float = 2.5e-4
+    optimizer: str = "adam"  # "adam" (the thesis) | "sgd" (momentum 0.9)
     weight_decay: float = 0.0
     schedule: str = "constant"  # "constant" | "cosine" | "step"
     warmup_steps: int = 0
@@ -102,6 +103,8 @@ class TrainConfig:
     hetero_weight: float = 1.0  # weight of part 2's heteroscedastic NLL when the model has a logvar head
 
     def __post_init__(self) -> None:
+        if self.optimizer not in ("adam", "sgd"):
+            raise ValueError("optimizer must be adam or sgd")
         if self.schedule not in ("constant", "cosine", "step"):
             raise ValueError("schedule must be constant, cosine or step")
         for name in ("bf16", "channels_last"):
@@ -226,7 +229,12 @@ class Trainer:
             self.model.to(memory_format=torch.channels_last)
         self.bf16 = tc.bf16 == "on" or (tc.bf16 == "auto" and bf16_supported(self.device))
         self.train_module: torch.nn.Module = self.model  # DistributedDataParallel(model) under torchrun
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        if tc.optimizer == "adam":
+            self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        else:
+            self.optimizer = torch.optim.SGD(
+                self.model.parameters(), lr=tc.lr, momentum=0.9, weight_decay=tc.weight_decay
+            )
         self.step_count = 0
         self.calibration: dict = {}
         self.metrics: dict = {}

@@ -75,7 +75,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(fp32_trained, frames,
 
 
 def test_resumed_trainer_continues_with_the_same_losses(frames, tmp_path):
-    t = _train(frames, 3, bf16="off", augment=True, deterministic=True)
+    t = _train(frames, 3, bf16="off", augment=True)
     t.save(tmp_path / "a.ckpt")
     batch_frames = frames[:8]
     ref = [t.train_on(batch_frames)["loss"] for _ in range(3)]
