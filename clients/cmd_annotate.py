@@ -66,6 +66,10 @@ def run(args) -> int:
                 root=root,
                 units=args.units,
             )
+            print(
+                f"annotate: scene server {scene_ep}"
+                + ("" if args.scene else " (started here; stops at exit)")
+            )
             session.start()
             if session.mesh is not None:
                 m = session.mesh

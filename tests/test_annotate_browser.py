@@ -22,7 +22,7 @@ import pytest
 from clients.annotate.server import make_server, serve_in_thread
 from clients.annotate.session import Session
 from clients.annotate.view import rot_x, rot_y
-from protocol.client import Client
+from protocol.client import Client, ServiceTimeout
 from scene_server.generate.keypoints_file import load_keypoints
 from scene_server.mesh import load_mesh
 from tests.conftest import REPO
@@ -234,11 +234,14 @@ def test_drag_orbits_the_camera_about_the_mesh_centre(page, app):
 def test_click_on_the_object_lists_the_exact_raycast_hit(page, app, scene):
     _reset(app, page)
     (u0, v0), *_ = _inner_pixels(_mask(app, scene), 1)
-    e = _click_pixel(page, app, u0, v0, 1)
+    # aim a quarter pixel off the pixel centre: the page must keep sub-pixel positions through its CSS scaling
+    aim_u, aim_v = u0 + 0.25, v0 - 0.25
+    x, y = _css_of_pixel(page, app, aim_u, aim_v)
+    page.mouse.click(x, y)
+    _wait_count(page, 1)
+    e = _entries(page)[-1]
     u, v = float(e["u"]), float(e["v"])
-    scale = _view(app)["width"] / _img_rect(page)["w"]
-    # the page mapped the CSS click back to the pixel centre it was aimed at (to the CSS pixel's resolution)
-    assert abs(u - u0) <= scale and abs(v - v0) <= scale
+    assert abs(u - aim_u) < 1e-6 and abs(v - aim_v) < 1e-6
     direct, _ = scene.call("raycast", {**_pose_args(app), "uv": [u, v]})
     assert direct["hit"]
     xyz = np.array([float(e["x"]), float(e["y"]), float(e["z"])])
@@ -506,42 +509,44 @@ def test_cli_accepts_the_compose_flags():
     assert (d.host, d.port, d.scene) == ("127.0.0.1", 8765, None)
 
 
-def test_cli_prints_the_url_and_serves_the_page(scene_service, mesh_path, workdir):
+def test_cli_starts_its_own_scene_server_prints_the_url_and_stops_cleanly(mesh_path, workdir):
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "clients.cli",
-            "annotate",
-            "--mesh",
-            str(mesh_path),
-            "--out",
-            "cli_kp.json",
-            "--scene",
-            scene_service,
-            "--port",
-            "0",
-            "--no-browser",
-        ],
+        [sys.executable, "-m", "clients.cli", "annotate", "--mesh", str(mesh_path), "--out", "cli_kp.json"]
+        + ["--port", "0", "--no-browser"],
         cwd=workdir,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
         env={**os.environ, "PYTHONPATH": str(REPO)},
     )
+    scene_ep = url = None
     try:
-        url = None
         for line in proc.stdout:
+            if line.startswith("annotate: scene server "):
+                scene_ep = line.split()[3]
+                assert "started here" in line
             if line.startswith("annotate: open "):
                 url = line.split()[2]
                 break
+        assert scene_ep and scene_ep.startswith("tcp://127.0.0.1:")
         assert url and url.startswith("http://127.0.0.1:")
         host, port = url[len("http://") :].rstrip("/").split(":")
-        conn = http.client.HTTPConnection(host, int(port), timeout=10)
+        conn = http.client.HTTPConnection(host, int(port), timeout=30)
         conn.request("GET", "/")
         r = conn.getresponse()
         assert r.status == 200 and b"keyloc annotate" in r.read()
+        conn.request("GET", "/api/state")
+        r = conn.getresponse()
+        state = json.loads(r.read())
+        assert (
+            r.status == 200
+            and state["mesh"]["n_faces"] > 0
+            and state["image"]["src"].startswith("data:image/png")
+        )
         conn.close()
     finally:
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=20) == 0
+        assert proc.wait(timeout=30) == 0
+    # the scene server it started is gone too
+    with Client(scene_ep, retries=1) as c, pytest.raises(ServiceTimeout):
+        c.ping(timeout_s=0.5)
