@@ -159,7 +159,11 @@ class Session:
             )
         except UserError as e:
             self.mesh, self.view = None, None
-            self.mesh_error = f"Cannot load the mesh {self.mesh_path}: {e.message}"
+            reason = e.message.removeprefix("The scene server refused load_mesh: ")
+            if e.status == 400:  # the op's message names the file and the problem
+                self.mesh_error = f"Cannot load the mesh: {reason}"
+            else:
+                self.mesh_error = f"Cannot load the mesh {self.mesh_path}: {reason}"
             raise UserError(self.mesh_error, e.status) from None
         self.mesh_error = None
         if self.view is None:

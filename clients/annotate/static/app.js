@@ -66,6 +66,7 @@ function draw(s) {
     img.src = s.image.src;
     img.dataset.rev = s.image.rev;
   }
+  stage.classList.toggle("empty", !img.getAttribute("src"));
   if (s.view) {
     img.width = s.view.width;
     img.height = s.view.height;
