@@ -4,7 +4,8 @@
 The image goes to the NN service (keypoints with covariances come back), the scene service solves PnP with the
 3D keypoints and K, and the result (CONTRACTS.md "predict result": keypoints, pose with cov6, timing_ms) is
 written to --out. --image may be a folder: every .png/.jpg/.jpeg in it is predicted, --out is then a folder
-of <stem>.json (and --overlay a folder of <stem>.png). --pnp takes "[ransac+]METHOD[+lm|+weighted]", METHOD one
+of <stem>.json (and --overlay a folder of <stem>.png). --image may also be a BOP scene folder (with
+scene_camera.json and rgb/): each image then uses its own cam_K and --camera is not needed. --pnp takes "[ransac+]METHOD[+lm|+weighted]", METHOD one
 of epnp_iterative (default, DREAM: EPnP then ITERATIVE), iterative, epnp, sqpnp, p3p, ap3p, ippe, dls, upnp
 (dls and upnp run EPnP: OpenCV 5 removed them). Exit status: 0 with a pose, 2 when no pose was found (too few
 usable keypoints or a failed solve), 1 on errors.
@@ -31,7 +32,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--model", required=True, help="checkpoint (keyloc.ckpt)")
     p.add_argument("--image", required=True, help="image file, or a folder of images (batch)")
     p.add_argument(
-        "--camera", required=True, help="camera file (keyloc JSON, BOP, ROS YAML, OpenCV XML/YAML)"
+        "--camera",
+        default=None,
+        help="camera file (keyloc JSON, BOP, ROS YAML, OpenCV XML/YAML); not needed for a BOP scene folder",
     )
     p.add_argument("--keypoints", required=True, help="keypoint-set file the model was trained on")
     p.add_argument("--out", required=True, help="result JSON (a folder in batch mode)")
@@ -113,8 +116,29 @@ def write_overlay(path: Path, image, result: dict, camera, mesh, sigma: float) -
 
 def _images(path: Path) -> list[Path]:
     if path.is_dir():
+        if (path / "scene_camera.json").exists():
+            path = next((path / d for d in ("rgb", "gray") if (path / d).is_dir()), path)
         return sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     return [path]
+
+
+def _bop_cameras(scene: Path):
+    """{image stem: Camera} from a BOP scene's scene_camera.json (image size read from each image)."""
+    import cv2
+
+    from scene_server.camera import Camera
+
+    cams = json.loads((scene / "scene_camera.json").read_text())
+    out = {}
+    for img in _images(scene):
+        entry = cams.get(str(int(img.stem))) if img.stem.isdigit() else None
+        if entry is None:
+            continue
+        h, w = cv2.imread(str(img), cv2.IMREAD_UNCHANGED).shape[:2]
+        out[img.stem] = Camera(
+            K=[entry["cam_K"][0:3], entry["cam_K"][3:6], entry["cam_K"][6:9]], width=w, height=h
+        )
+    return out
 
 
 def run(args) -> int:
@@ -124,20 +148,29 @@ def run(args) -> int:
 
     from .services import services
 
-    try:
-        spec = PnPSpec.parse(args.pnp, args.ransac_px)
-        keypoints = load_keypoint_set(args.keypoints)
-        camera = load_camera(args.camera)
-    except (ValueError, CameraFileError) as e:
-        print(f"keyloc predict: {e}", file=sys.stderr)
-        return 1
     image_path = Path(args.image)
     if not image_path.exists():
         print(f"keyloc predict: {image_path}: no such file or folder", file=sys.stderr)
         return 1
+    bop_scene = image_path.is_dir() and (image_path / "scene_camera.json").exists()
+    try:
+        spec = PnPSpec.parse(args.pnp, args.ransac_px)
+        keypoints = load_keypoint_set(args.keypoints)
+        if bop_scene:
+            cameras = _bop_cameras(image_path)
+            camera = next(iter(cameras.values()), None)
+        elif args.camera is None:
+            raise ValueError("--camera is required (except for a BOP scene folder)")
+        else:
+            camera = load_camera(args.camera)
+    except (ValueError, CameraFileError, KeyError) as e:
+        print(f"keyloc predict: {e}", file=sys.stderr)
+        return 1
     images = _images(image_path)
+    if bop_scene:
+        images = [p for p in images if p.stem in cameras]
     batch = image_path.is_dir()
-    if not images:
+    if not images or camera is None:
         print(f"keyloc predict: {image_path}: no images", file=sys.stderr)
         return 1
     out = Path(args.out)
@@ -164,6 +197,8 @@ def run(args) -> int:
             Predictor(scene_ep, nn_ep, args.model, keypoints, config) as predictor,
         ):
             for img_path in images:
+                if bop_scene:
+                    camera = cameras[img_path.stem]
                 image, decode_ms = read_image(img_path)
                 result = predictor.predict(image, camera, prior_uv, prior_valid, decode_ms=decode_ms)
                 result["image"] = str(img_path)

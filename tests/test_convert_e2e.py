@@ -172,6 +172,47 @@ def test_evaluate_writes_every_artefact_and_its_figures_match_the_library(tiny, 
     assert "model/epnp_iterative" in report and "model/ransac+sqpnp" in report
 
 
+def test_predict_batch_over_a_bop_scene_uses_each_images_camera(tiny, scene_service, nn_service):
+    scene = tiny["ds"] / "test" / "000000"
+    out_dir = tiny["dir"] / "batch"
+    out = _keyloc(
+        "predict", "--model", str(tiny["model"]), "--image", str(scene), "--keypoints", str(tiny["kp"]),
+        "--out", str(out_dir), "--min-score", "0", "--scene", scene_service, "--nn", nn_service,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    cams = json.loads((scene / "scene_camera.json").read_text())
+    files = sorted(out_dir.glob("*.json"))
+    assert [f.stem for f in files] == [f"{int(k):06d}" for k in sorted(cams, key=int)]
+    for f in files:
+        r = json.loads(f.read_text())
+        np.testing.assert_array_equal(np.ravel(r["K"]), cams[str(int(f.stem))]["cam_K"])
+
+
+def test_predict_with_a_distorted_camera_undistorts_the_photo_first(tiny, scene_service, nn_service):
+    tmp = tiny["dir"]
+    image = sorted((tiny["ds"] / "test" / "000000" / "rgb").glob("*.png"))[1]
+    (tmp / "cam_dist.json").write_text(json.dumps({**CAM, "dist": [-0.2, 0.05, 0.0, 0.0, 0.0]}))
+    out = _keyloc(
+        "predict", "--model", str(tiny["model"]), "--image", str(image), "--camera", str(tmp / "cam_dist.json"),
+        "--keypoints", str(tiny["kp"]), "--out", str(tmp / "dist.json"), "--min-score", "0", "--json",
+        "--scene", scene_service, "--nn", nn_service,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout)
+    assert r["image_frame"] == "undistorted" and r["timing_ms"]["undistort"] > 0
+    # PnP ran with the pinhole K on the undistorted keypoints
+    uv = np.array([k["uv"] for k in r["keypoints"]])
+    from scene_server.generate.keypoints_file import load_keypoints
+
+    ref = solve_pnp(
+        load_keypoints(tiny["kp"]).xyz,
+        uv,
+        np.array(CAM["K"]),
+        cov=np.array([k["cov"] for k in r["keypoints"]]),
+    )
+    np.testing.assert_allclose(r["pose"]["t"], ref.t, atol=1e-9)
+
+
 PVNET_C = np.array(
     [-0.0002315, 0.0020155, 0.0132825]
 )  # PVNet cat frame -> BOP obj_000006 frame (PROVENANCE.md)
