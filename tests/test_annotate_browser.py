@@ -231,6 +231,26 @@ def test_drag_orbits_the_camera_about_the_mesh_centre(page, app):
     assert page.eval_on_selector("#view", "e => e.naturalWidth") == _view(app)["width"]
 
 
+def test_zoom_and_pan_buttons_move_the_camera(page, app):
+    _reset(app, page)
+    v0 = _view(app)
+    target = np.asarray(app.session.mesh["bounds"]).mean(axis=0)
+    c0 = np.array(v0["R"]) @ target + np.array(v0["t"])  # the mesh centre in the camera frame
+    _orbit_clicks(page, "#zoom-in", 1)  # distance x 0.8
+    v1 = _view(app)
+    c1 = np.array(v1["R"]) @ target + np.array(v1["t"])
+    np.testing.assert_allclose(c1, [c0[0], c0[1], 0.8 * c0[2]], rtol=0, atol=1e-12)
+    _orbit_clicks(page, "#pan-right", 1)  # 40 image px at the centre's depth
+    v2 = _view(app)
+    c2 = np.array(v2["R"]) @ target + np.array(v2["t"])
+    np.testing.assert_allclose(c2, c1 + [40 * c1[2] / v2["K"][0][0], 0, 0], rtol=0, atol=1e-12)
+    # so the centre's image moves by exactly 40 px
+    u1 = v1["K"][0][0] * c1[0] / c1[2] + v1["K"][0][2]
+    u2 = v2["K"][0][0] * c2[0] / c2[2] + v2["K"][0][2]
+    assert u2 - u1 == pytest.approx(40.0, abs=1e-9)
+    np.testing.assert_array_equal(v2["R"], v0["R"])
+
+
 def test_click_on_the_object_lists_the_exact_raycast_hit(page, app, scene):
     _reset(app, page)
     (u0, v0), *_ = _inner_pixels(_mask(app, scene), 1)
