@@ -56,6 +56,9 @@ def _add_args(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from protocol.threads import configure_threads
+
+    configure_threads(use_torch=False)  # KEYLOC_THREADS, before torch is imported (--threads overrides)
     import numpy as np
     import torch
 

@@ -133,3 +133,28 @@ def test_replay_ring_is_thread_safe():
     for th in threads:
         th.join()
     assert ring.stats()["added"] == 2000 and len(ring) == 1000 and ring.stats()["evicted"] == 1000
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        {"name": "hourglass", "features": 16, "prior_channels": True},
+        {"name": "filtering", "features": 16},
+        {"name": "resnet_reg"},
+        {"name": "roked", "prior_channels": True, "logvar_head": True},
+        {"name": "dream"},
+    ],
+    ids=lambda c: c["name"],
+)
+def test_every_network_trains_and_predicts(cfg, frames):
+    t = Trainer(
+        {**cfg, "num_keypoints": 4}, InputConfig(64, 64), train_cfg=TrainConfig(batch_size=2, bf16="off")
+    )
+    before = {k: v.clone() for k, v in t.model.state_dict().items()}
+    r1 = t.train_on(frames[:2])
+    r2 = t.train_on(frames[:2])
+    assert np.isfinite(r1["loss"]) and np.isfinite(r2["loss"]) and r2["step"] == 2
+    assert any(not torch.equal(before[k], v) for k, v in t.model.state_dict().items())
+    s = frames[0]
+    p = t.predict_arrays(s.image, prior_uv=s.uv if t.model.uses_priors else None)
+    assert p["uv"].shape == (4, 2) and np.all(np.isfinite(p["uv"]))
