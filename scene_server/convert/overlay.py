@@ -161,12 +161,12 @@ def draw_pose_overlay(
     their sigma ellipses (yellow), and a title line. mesh = (vertices [V,3] in model units of the pose, faces)."""
     h, w = image.shape[:2]
     out = np.ascontiguousarray(image).copy()
+    lw = max(1, int(round(w / 320)))  # 2 px on a 640 px photo, still visible in a half-size contact sheet
     if mesh is not None and gt_pose is not None:
-        out = draw_outline(
-            out, mesh_outline(mesh[0], mesh[1], gt_pose[0], gt_pose[1], K, (w, h), dist), CYAN, 1
-        )
+        gt_outline = mesh_outline(mesh[0], mesh[1], gt_pose[0], gt_pose[1], K, (w, h), dist)
+        out = draw_outline(out, gt_outline, CYAN, lw)
     if mesh is not None and R is not None and t is not None:
-        out = draw_outline(out, mesh_outline(mesh[0], mesh[1], R, t, K, (w, h), dist), GREEN, 2)
+        out = draw_outline(out, mesh_outline(mesh[0], mesh[1], R, t, K, (w, h), dist), GREEN, lw)
     if uv is not None:
         out = draw_keypoints(out, uv, RED, 3.0, labels, cov, sigma)
     if title:
