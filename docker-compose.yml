@@ -6,6 +6,8 @@ services:
     build: .
     command: ["python", "-m", "scene_server", "--bind", "tcp://0.0.0.0:5555", "--log-level", "INFO"]
     ports: ["5555:5555"]
+    # load_mesh reads files on the scene server's side: mount the same data folder as the form
+    volumes: ["./data:/data"]
     environment:
       PYOPENGL_PLATFORM: egl
       KEYLOC_THREADS: "1"

@@ -74,3 +74,10 @@ def test_annotate_service_uses_the_cli_and_the_web_form_port():
 
     ns = build_parser().parse_args(cmd[1:])
     assert ns.port == 8765 and ns.scene == "tcp://scene:5555" and Path(ns.mesh).name == "model.ply"
+
+
+def test_the_scene_service_sees_the_mesh_the_form_asks_it_to_load():
+    mesh = COMPOSE["services"]["annotate"]["command"]
+    mesh_path = mesh[mesh.index("--mesh") + 1]
+    scene_mounts = [v.split(":")[1] for v in COMPOSE["services"]["scene"].get("volumes", [])]
+    assert any(mesh_path.startswith(m.rstrip("/") + "/") for m in scene_mounts)
