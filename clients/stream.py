@@ -47,6 +47,7 @@ class StreamJob:
     mix_fraction: float = 0.0
     image_encoding: str = "raw"  # "raw" (uint8 array) or "png"
     timeout_s: float = 10.0
+    extra_args: dict = field(default_factory=dict)  # added to every train_frame (see train_frame_request)
 
 
 @dataclass
@@ -68,9 +69,11 @@ class StreamOptions:
     status_every_s: float = 1.0
     progress: bool = True
     loss_png: str | None = None
-    train_args: dict = field(
-        default_factory=dict
-    )  # extra args for the first train_frame (model/trainer config)
+    # added to every train_frame: model_config, input, heatmap, train, stream (used by the NN service when the
+    # frame creates its model), echo_target; keypoints_sha256 and keypoint_names are always sent
+    train_args: dict = field(default_factory=dict)
+    keep_replies: bool = False  # summary["replies"]: every accepted train_frame result
+    dead_after_s: float = 30.0  # the NN service is declared dead after this long without an answer
 
 
 class StreamError(RuntimeError):
@@ -86,24 +89,28 @@ def train_frame_request(
     prior_uv: np.ndarray | None = None,
     prior_valid: np.ndarray | None = None,
     encoding: str = "raw",
+    extra_args: dict | None = None,
 ) -> tuple[dict, dict]:
-    """(args, buffers) of one train_frame request (CONTRACTS.md: frame id, K, uv, vis, optional prior; the image
-    as buffer "image")."""
-    args = {
-        "frame_id": frame_id,
-        "K": np.asarray(K, np.float64).tolist(),
-        "uv": np.asarray(uv, np.float64).tolist(),
-        "vis": [int(v) for v in vis],
-    }
-    if prior_uv is not None:
-        args["prior_uv"] = np.asarray(prior_uv, np.float64).tolist()
-        args["prior_valid"] = [bool(v) for v in prior_valid]
+    """(args, buffers) of one train_frame request (docs/ops/train_frame.md): frame_id, K, uv, vis in args;
+    the image as buffer "image" (a raw uint8 array, or PNG); prior_uv (float64 [K, 2]) and prior_valid
+    (bool [K]) as buffers. `extra_args` (model_config, input, train, stream, keypoints_sha256, keypoint_names,
+    echo_target) are added as they are."""
+    args = dict(extra_args or {})
+    args.update(
+        frame_id=frame_id,
+        K=np.asarray(K, np.float64).tolist(),
+        uv=np.asarray(uv, np.float64).tolist(),
+        vis=[int(v) for v in vis],
+    )
     if encoding == "png":
         from protocol.service import Image
 
-        buffers = {"image": Image(np.ascontiguousarray(image), "png")}
+        buffers: dict = {"image": Image(np.ascontiguousarray(image), "png")}
     else:
         buffers = {"image": np.ascontiguousarray(image, dtype=np.uint8)}
+    if prior_uv is not None:
+        buffers["prior_uv"] = np.ascontiguousarray(prior_uv, dtype=np.float64)
+        buffers["prior_valid"] = np.ascontiguousarray(prior_valid, dtype=bool)
     return args, buffers
 
 
@@ -242,7 +249,14 @@ def stream_worker(wid: int, n_workers: int, job: StreamJob, stop, out_q, max_ind
                 frame_id, K, uv, vis, image = f"{job.seed}:{index}", gt.K, inst.uv, inst.vis, gt.rgb
                 prior = (inst.prior_uv, inst.prior_valid) if job.send_prior else None
             args, buffers = train_frame_request(
-                frame_id, K, uv, vis, image, *(prior or (None, None)), encoding=job.image_encoding
+                frame_id,
+                K,
+                uv,
+                vis,
+                image,
+                *(prior or (None, None)),
+                encoding=job.image_encoding,
+                extra_args=job.extra_args,
             )
             t_render = time.monotonic() - t0
             # blocks while the previous frame is still in flight: at most one rendered frame waits
@@ -263,7 +277,8 @@ def stream_worker(wid: int, n_workers: int, job: StreamJob, stop, out_q, max_ind
             except queue.Full:
                 if failed.is_set() or not th.is_alive():
                     break
-        th.join(timeout=job.timeout_s * 3 + 5)
+        # a normal end lets the last frame arrive; a stop or a dead service does not wait for its retries
+        th.join(timeout=2.0 if stop.is_set() or failed.is_set() else job.timeout_s * 3 + 5)
         renderer.close()
         out_q.put(("done", wid))
 
@@ -319,8 +334,7 @@ def plot_loss(history: list[tuple[int, float]], path: str | Path) -> Path:
 def stream(opts: StreamOptions) -> dict:
     """Run a stream as configured; returns a summary dict. Raises StreamError when a side dies."""
     from clients.services import services
-    from protocol.client import Client
-    from protocol.errors import RemoteError, ServiceTimeout
+    from protocol.errors import ServiceTimeout
     from scene_server.control.generate import load_keypoints_file, set_thread_env
     from scene_server.control.randomize import RandomizationConfig, for_mesh
     from scene_server.mesh import load_mesh
@@ -331,145 +345,183 @@ def stream(opts: StreamOptions) -> dict:
     lm = load_mesh(opts.mesh, opts.units)
     kp_json, kp_xyz = load_keypoints_file(opts.keypoints, lm)
     cfg = for_mesh(opts.config or RandomizationConfig(), lm.mesh)
+    svc = services(nn=opts.nn, need=("nn",))
+    try:
+        _scene_ep, nn_ep = svc.__enter__()
+    except ServiceTimeout as e:
+        raise StreamError(f"the NN service at {opts.nn} does not answer ping ({e}); is it running?") from None
+    try:
+        return _run(opts, nn_ep, kp_json, kp_xyz, cfg)
+    finally:
+        svc.__exit__(None, None, None)
+
+
+def _run(opts: StreamOptions, nn_ep: str, kp_json: dict, kp_xyz: np.ndarray, cfg) -> dict:
+    """The stream proper, against a reachable NN service at nn_ep."""
+    from protocol.client import Client
+    from protocol.errors import RemoteError, ServiceTimeout
+
     out = Path(opts.out)
     loss_png = Path(opts.loss_png) if opts.loss_png else out.with_suffix(".loss.png")
     history: list[tuple[int, float]] = []
-    summary: dict = {"out": str(out), "loss_png": str(loss_png)}
-
-    with services(nn=opts.nn, need=("nn",)) as (_scene_ep, nn_ep):
-        ctl = Client(nn_ep, name="keyloc-stream")
-        resumed = False
-        if out.exists():
-            ctl.call("load", {"path": str(out.resolve())}, wait_busy_s=60.0)
-            resumed = True
-        job = StreamJob(
-            mesh_path=str(opts.mesh),
-            units=opts.units,
-            keypoints_xyz=kp_xyz.tolist(),
-            config=cfg.to_json(),
-            seed=opts.seed,
-            nn_endpoint=nn_ep,
-            send_prior=opts.send_prior,
-            mix_dataset=opts.mix_dataset,
-            mix_fraction=opts.mix_fraction,
+    summary: dict = {"out": str(out), "loss_png": str(loss_png), "nn_endpoint": nn_ep}
+    ctl = Client(nn_ep, name="keyloc-stream")
+    resumed = False
+    if out.exists():
+        load_args = {"path": str(out.resolve())}
+        for name in ("stream", "train"):
+            if isinstance(opts.train_args.get(name), dict):
+                load_args[name] = opts.train_args[name]
+        ctl.call("load", load_args, wait_busy_s=60.0)
+        resumed = True
+    extra = dict(opts.train_args)
+    extra.setdefault("keypoints_sha256", kp_json["sha256"])
+    extra.setdefault("keypoint_names", [k["name"] for k in kp_json["keypoints"]])
+    job = StreamJob(
+        mesh_path=str(opts.mesh),
+        units=opts.units,
+        keypoints_xyz=kp_xyz.tolist(),
+        config=cfg.to_json(),
+        seed=opts.seed,
+        nn_endpoint=nn_ep,
+        send_prior=opts.send_prior,
+        mix_dataset=opts.mix_dataset,
+        mix_fraction=opts.mix_fraction,
+        extra_args=extra,
+    )
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    out_q = ctx.Queue()
+    procs = [
+        ctx.Process(
+            target=stream_worker,
+            args=(w, opts.workers, job, stop, out_q, opts.frames),
+            name=f"keyloc-scene-worker-{w}",
+            daemon=True,
         )
-        ctx = mp.get_context("spawn")
-        stop = ctx.Event()
-        out_q = ctx.Queue()
-        procs = [
-            ctx.Process(
-                target=stream_worker,
-                args=(w, opts.workers, job, stop, out_q, opts.frames),
-                name=f"keyloc-scene-worker-{w}",
-                daemon=True,
-            )
-            for w in range(opts.workers)
-        ]
-        for p in procs:
-            p.start()
-        t0 = time.monotonic()
-        deadline = t0 + opts.minutes * 60.0 if opts.minutes is not None else None
-        sent = refused = 0
-        sent_times: list[float] = []
-        done: set[int] = set()
-        status = None
-        last_status = last_save = last_print = t0
-        failure: str | None = None
-        fresh_frames = 0
-        try:
-            while True:
-                now = time.monotonic()
+        for w in range(opts.workers)
+    ]
+    for p in procs:
+        p.start()
+    t0 = time.monotonic()
+    deadline = t0 + opts.minutes * 60.0 if opts.minutes is not None else None
+    sent = refused = 0
+    sent_times: list[float] = []
+    done: set[int] = set()
+    status = None
+    last_status = last_save = last_print = status_ok_at = t0
+    failure: str | None = None
+    fresh_frames = 0
+    replies: list[dict] = []
+    try:
+        while True:
+            now = time.monotonic()
+            try:
+                msg = out_q.get(timeout=0.1)
+            except queue.Empty:
+                msg = None
+            if msg is not None:
+                kind = msg[0]
+                if kind == "sent":
+                    sent += 1
+                    refused += msg[3]
+                    sent_times.append(time.monotonic())
+                    if not str(msg[2]).startswith("mix:"):
+                        fresh_frames += 1
+                    if opts.keep_replies:
+                        replies.append(msg[7])
+                elif kind == "done":
+                    done.add(msg[1])
+                elif kind == "nn_dead":
+                    failure = (
+                        f"the NN service at {nn_ep} stopped answering ({msg[2]}). It died or hangs. "
+                        f"Restart it and rerun the same command: training resumes from {out} "
+                        f"(last saved {'at step ' + str(summary.get('saved_step')) if summary.get('saved_step') is not None else 'never in this run'})."
+                    )
+                    break
+                elif kind == "error":
+                    failure = msg[2]
+                    break
+            for w, p in enumerate(procs):
+                if w not in done and p.exitcode is not None and p.exitcode != 0:
+                    failure = (
+                        f"scene worker {w} (pid {p.pid}) died with exit code {p.exitcode}; the NN "
+                        f"service is unaffected. Rerun the command to continue."
+                    )
+            if failure:
+                break
+            if len(done) == len(procs):
+                break
+            if opts.frames is not None and sent >= opts.frames:
+                break
+            if deadline is not None and now >= deadline:
+                break
+            if now - last_status >= opts.status_every_s:
+                last_status = now
                 try:
-                    msg = out_q.get(timeout=0.1)
-                except queue.Empty:
-                    msg = None
-                if msg is not None:
-                    kind = msg[0]
-                    if kind == "sent":
-                        sent += 1
-                        refused += msg[3]
-                        sent_times.append(time.monotonic())
-                        if not str(msg[2]).startswith("mix:"):
-                            fresh_frames += 1
-                    elif kind == "done":
-                        done.add(msg[1])
-                    elif kind == "nn_dead":
+                    status, _ = ctl.call("train_status", {}, timeout_s=5.0, retries=1)
+                    status_ok_at = time.monotonic()
+                except ServiceTimeout as e:
+                    # a busy service (building its model, a long save) may miss a poll; silence for
+                    # dead_after_s means it is gone (60 s before its first answer: the model may be building)
+                    limit = opts.dead_after_s if status is not None else max(opts.dead_after_s, 60.0)
+                    if time.monotonic() - status_ok_at > limit:
                         failure = (
-                            f"the NN service at {nn_ep} stopped answering ({msg[2]}). It died or hangs. "
-                            f"Restart it and rerun the same command: training resumes from {out} "
-                            f"(last saved {'at step ' + str(summary.get('saved_step')) if summary.get('saved_step') is not None else 'never in this run'})."
+                            f"the NN service at {nn_ep} has not answered train_status for "
+                            f"{limit:.0f} s ({e}). It died or hangs; restart it and rerun the "
+                            f"same command to resume from {out}."
                         )
                         break
-                    elif kind == "error":
-                        failure = msg[2]
-                        break
-                for w, p in enumerate(procs):
-                    if w not in done and p.exitcode is not None and p.exitcode != 0:
-                        failure = (
-                            f"scene worker {w} (pid {p.pid}) died with exit code {p.exitcode}; the NN "
-                            f"service is unaffected. Rerun the command to continue."
-                        )
-                if failure:
-                    break
-                if len(done) == len(procs):
-                    break
-                if opts.frames is not None and sent >= opts.frames:
-                    break
-                if deadline is not None and now >= deadline:
-                    break
-                if now - last_status >= opts.status_every_s:
-                    last_status = now
-                    try:
-                        status, _ = ctl.call("train_status", {}, timeout_s=5.0, retries=1)
-                    except ServiceTimeout as e:
-                        failure = f"the NN service at {nn_ep} stopped answering train_status ({e})."
-                        break
-                    if isinstance(status.get("loss"), int | float):
-                        history.append((int(status.get("step", 0)), float(status["loss"])))
-                if now - last_save >= opts.save_every_s:
-                    last_save = now
+                if status is not None and isinstance(status.get("loss"), int | float):
+                    history.append((int(status.get("step", 0)), float(status["loss"])))
+            if now - last_save >= opts.save_every_s:
+                last_save = now
+                try:
                     res, _ = ctl.call("save", {"path": str(out.resolve())}, wait_busy_s=60.0)
-                    summary["saved_step"] = res.get("step")
-                if opts.progress and now - last_print >= 0.5:
-                    last_print = now
-                    recent = [t for t in sent_times if t > now - 10.0]
-                    fps = len(recent) / min(10.0, max(now - t0, 1e-6))
-                    sys.stderr.write("\r" + _fmt_status(sent, fps, status, now - t0).ljust(100))
-                    sys.stderr.flush()
-        finally:
-            stop.set()
-            for p in procs:
-                p.join(timeout=30)
-            for p in procs:
-                if p.is_alive():
-                    p.terminate()
-                    p.join(timeout=5)
-            if opts.progress:
-                sys.stderr.write("\n")
-        elapsed = time.monotonic() - t0
-        summary.update(
-            frames_sent=sent,
-            refusals=refused,
-            seconds=elapsed,
-            resumed=resumed,
-            frames_per_s=sent / elapsed if elapsed > 0 else 0.0,
-            fresh_frames=fresh_frames,
-            workers=opts.workers,
-        )
-        if failure:
-            ctl.close()
-            raise StreamError(failure)
-        try:
-            status, _ = ctl.call("train_status", {}, timeout_s=5.0)
-            if isinstance(status.get("loss"), int | float):
-                history.append((int(status.get("step", 0)), float(status["loss"])))
-            res, _ = ctl.call("save", {"path": str(out.resolve())}, wait_busy_s=120.0)
-        except (ServiceTimeout, RemoteError) as e:
-            raise StreamError(f"the NN service at {nn_ep} could not save the checkpoint: {e}") from e
-        finally:
-            ctl.close()
-        summary.update(status=status, saved=res, history=history)
-        plot_loss(history, loss_png)
+                except (ServiceTimeout, RemoteError) as e:
+                    failure = f"the NN service at {nn_ep} could not save {out}: {e}"
+                    break
+                summary["saved_step"] = res.get("step")
+            if opts.progress and now - last_print >= 0.5:
+                last_print = now
+                recent = [t for t in sent_times if t > now - 10.0]
+                fps = len(recent) / min(10.0, max(now - t0, 1e-6))
+                sys.stderr.write("\r" + _fmt_status(sent, fps, status, now - t0).ljust(100))
+                sys.stderr.flush()
+    finally:
+        stop.set()
+        for p in procs:
+            p.join(timeout=30 if failure is None else 3)
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=5)
+        if opts.progress:
+            sys.stderr.write("\n")
+    elapsed = time.monotonic() - t0
+    summary.update(
+        frames_sent=sent,
+        refusals=refused,
+        seconds=elapsed,
+        resumed=resumed,
+        frames_per_s=sent / elapsed if elapsed > 0 else 0.0,
+        fresh_frames=fresh_frames,
+        workers=opts.workers,
+    )
+    if failure:
+        ctl.close()
+        raise StreamError(failure)
+    try:
+        status, _ = ctl.call("train_status", {}, timeout_s=5.0)
+        if isinstance(status.get("loss"), int | float):
+            history.append((int(status.get("step", 0)), float(status["loss"])))
+        res, _ = ctl.call("save", {"path": str(out.resolve())}, wait_busy_s=120.0)
+    except (ServiceTimeout, RemoteError) as e:
+        raise StreamError(f"the NN service at {nn_ep} could not save the checkpoint: {e}") from e
+    finally:
+        ctl.close()
+    summary.update(status=status, saved=res, history=history, replies=replies)
+    plot_loss(history, loss_png)
     return summary
 
 

@@ -81,7 +81,7 @@ def encode_png(img: np.ndarray) -> bytes:
     """PNG bytes of a uint8 HxWx3 RGB, uint8 HxW or uint16 HxW image (deterministic for the same array)."""
     if img.ndim == 3:
         img = np.ascontiguousarray(img[:, :, ::-1])
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()

@@ -239,9 +239,9 @@ def render_frame(
         width=W,
         height=H,
     )
-    depth_alone = renderer.render_depth(objects[:1], K)
-    mask = depth_alone > 0
     mask_visib = res.instance == 1
+    # alone, the object's silhouette is its visible part; with extras it needs its own depth pass
+    mask = renderer.render_depth(objects[:1], K) > 0 if len(objects) > 1 else mask_visib
 
     px_count_visib = int(mask_visib.sum())
     px_in_image = int(mask.sum())
