@@ -10,7 +10,7 @@ import pytest
 from scene_server.mesh import load_mesh
 from scene_server.render import Renderer, SceneObject
 
-IMAGES = ("3", "254", "756")  # spread over the sequence
+IMAGES = ("3", "47", "243", "258", "277", "503", "535", "756", "769", "968")  # spread over the sequence
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,8 @@ def test_rendered_mask_box_matches_bbox_obj(lmo):
             K = np.asarray(cams[im]["cam_K"], np.float64).reshape(3, 3)
             for e, inf in zip(gt[im], info[im]):
                 x, y, w, h = inf["bbox_obj"]
-                if w <= 0 or h <= 0:
+                # bbox_obj is the unclipped box of the projection; a truncated object's mask is clipped
+                if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > 639 or y + h > 479:
                     continue
                 R = np.asarray(e["cam_R_m2c"], np.float64).reshape(3, 3)
                 t = np.asarray(e["cam_t_m2c"], np.float64) / 1000.0
@@ -56,5 +57,5 @@ def test_rendered_mask_box_matches_bbox_obj(lmo):
                 n += 1
     finally:
         r.close()
-    assert n >= 20
+    assert n >= 60
     assert worst <= 2.5, f"worst bbox corner difference {worst} px over {n} instances"
