@@ -156,6 +156,8 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--bf16", default="auto", choices=("auto", "on", "off"))
+    p.add_argument("--channels-last", default="auto", choices=("auto", "on", "off"))
+    p.add_argument("--skip-accuracy", action="store_true", help="only the steps/s part")
     p.add_argument("--train-steps", type=int, default=250)
     p.add_argument("--eval-frames", type=int, default=250)
     p.add_argument("--threads", type=int, default=None)
@@ -171,6 +173,8 @@ def main() -> int:
         f"trainer/bare steps/s ratio: {steps['ratio_steps_per_s']:.3f} (goal >= 0.95); "
         f"{steps['trainer_gflops']:.1f} GFLOP/s achieved"
     )
+    if args.skip_accuracy:
+        return 0
     acc = bench_bf16(args)
     print(json.dumps({"bf16": acc}))
     print(f"bf16 vs fp32: {100 * acc['within_0.5px']:.1f}% of {acc['keypoints']} keypoints within 0.5 px")

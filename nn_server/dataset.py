@@ -4,7 +4,8 @@ Reading goes through the Control flow's reader (scene_server.control.bop_reader.
 to metres at the boundary. Per annotated instance of the chosen object:
 - keypoints: scene_kp.json's uv/vis when present (keyloc datasets); otherwise the keypoint set
   (DIR/keypoints/obj_%06d.json, or a given file) projected with the GT pose, vis 4 "unknown" (0 outside the image);
-- box: bbox_visib (else bbox_obj) of scene_gt_info.json, as (x0, y0, x1, y1) pixel centres, for crop mode;
+- box: bbox_visib (else bbox_obj) of scene_gt_info.json ([x, y, w, h] with w = x_max - x_min, as in bop_toolkit),
+  as (x0, y0, x1, y1), for crop mode;
 - prior: scene_prior.json's pose, projected to prior_uv (prior_valid where in front of the camera).
 In "full" input mode only one instance per image is used (a heatmap cannot tell two instances apart).
 """
@@ -65,8 +66,9 @@ def project(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> tuple
 def _box(b: list | None) -> np.ndarray | None:
     if b is None or b[2] <= 0 or b[3] <= 0:
         return None
+    # bop_toolkit's calc_2d_bbox: [x_min, y_min, x_max - x_min, y_max - y_min]
     x, y, w, h = (float(v) for v in b)
-    return np.array([x, y, x + w - 1, y + h - 1])
+    return np.array([x, y, x + w, y + h])
 
 
 def index_dataset(

@@ -54,8 +54,8 @@ def write_dataset(root: Path, samples: list[Sample], split: str = "train", f_px:
         h, w = s.image.shape[:2]
         cam[str(i)] = {"cam_K": [f_px, 0, (w - 1) / 2, 0, f_px, (h - 1) / 2, 0, 0, 1], "depth_scale": 0.1}
         gt[str(i)] = [{"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 0, 1000.0], "obj_id": 1}]
-        x0, y0 = s.uv.min(0)
-        x1, y1 = s.uv.max(0)
+        x0, y0 = np.floor(s.uv.min(0)).astype(int).tolist()
+        x1, y1 = np.ceil(s.uv.max(0)).astype(int).tolist()
         info[str(i)] = [
             {
                 "bbox_obj": [x0, y0, x1 - x0, y1 - y0],
