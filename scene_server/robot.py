@@ -124,15 +124,50 @@ class Robot:
                 if g.geometry.mesh.scale is not None:
                     loaded.apply_scale(np.asarray(g.geometry.mesh.scale, dtype=np.float64))
                 if max_faces is not None and len(loaded.faces) > max_faces:
-                    try:
-                        loaded = loaded.simplify_quadric_decimation(face_count=max_faces)
-                    except Exception:  # decimation needs fast_simplification; keep the full mesh without it
-                        pass
+                    loaded = decimate(loaded, max_faces)
                 origin = np.eye(4) if g.origin is None else np.asarray(g.origin, dtype=np.float64)
                 items.append((loaded, origin))
             if items:
                 out[link.name] = items
         return out
+
+
+def decimate(mesh, max_faces: int):
+    """At most max_faces triangles: quadric decimation where the `fast_simplification` package is installed,
+    else vertex clustering (vertices snapped to a grid whose cell grows until the face count fits; faces that
+    collapse are dropped). Vertex colours of the first vertex in each cell are kept."""
+    import trimesh
+
+    try:
+        return mesh.simplify_quadric_decimation(face_count=max_faces)
+    except Exception:  # fast_simplification is not installed here: cluster instead
+        pass
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces)
+    colors = None
+    if getattr(mesh.visual, "kind", None) == "vertex":
+        colors = np.asarray(mesh.visual.vertex_colors)
+    lo = v.min(axis=0)
+    cell = float(np.linalg.norm(v.max(axis=0) - lo)) / np.sqrt(max_faces)
+    for _ in range(60):
+        keys = np.floor((v - lo) / cell).astype(np.int64)
+        _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        inverse = inverse.ravel()
+        nf = inverse[f]
+        ok = (nf[:, 0] != nf[:, 1]) & (nf[:, 1] != nf[:, 2]) & (nf[:, 0] != nf[:, 2])
+        nf = np.unique(np.sort(nf[ok], axis=1), axis=0, return_index=True)[1]
+        faces = inverse[f][ok][np.sort(nf)]
+        if len(faces) <= max_faces:
+            break
+        cell *= 1.25
+    # cell centroid of the merged vertices
+    counts = np.bincount(inverse, minlength=len(first)).astype(np.float64)
+    verts = np.stack([np.bincount(inverse, weights=v[:, i], minlength=len(first)) for i in range(3)], 1)
+    verts /= counts[:, None]
+    out = trimesh.Trimesh(verts, faces, process=False)
+    if colors is not None:
+        out.visual = trimesh.visual.ColorVisuals(out, vertex_colors=colors[first])
+    return out
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:

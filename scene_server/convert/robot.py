@@ -141,3 +141,147 @@ def camera_to_base(
 
     x = keypoints_in_base(robot, np.asarray(q, float), links, xyz_link)
     return solve_pnp(x, np.asarray(uv, float), K, method=method, refine=refine, cov=cov)
+
+
+# ------------------------------------------------------------------------------------ priors over the protocol
+
+
+def _links_xyz(keypoint_set) -> tuple[list[str], np.ndarray]:
+    """(links, xyz [N,3] in each link's frame) from a KeypointSet (keypoints with .link/.xyz) or a list of
+    LinkKeypoint."""
+    kps = getattr(keypoint_set, "keypoints", keypoint_set)
+    links = [k.link for k in kps]
+    if any(not link for link in links):
+        raise ValueError("keypoints: every robot keypoint needs a link")
+    return links, np.asarray([k.xyz for k in kps], dtype=np.float64).reshape(-1, 3)
+
+
+def joints_from_prior(prior_doc: dict, robot: Robot) -> np.ndarray:
+    """The joint vector (robot.joint_names order) of a `{"type": "joints", "names": [...], "positions": [...]}`
+    prior, checked: names known and complete, one finite position each, within limits (+/- 0.01 rad, then
+    clipped). `names` may be omitted, and then the positions are in robot.joint_names order.
+    Raises ValueError naming the field and the joint."""
+    if not isinstance(prior_doc, dict) or prior_doc.get("type") != "joints":
+        raise ValueError('prior: a joint-angle prior has "type": "joints"')
+    pos = prior_doc.get("positions")
+    if not isinstance(pos, list) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in pos
+    ):
+        raise ValueError("positions: must be a list of numbers (radians; metres for prismatic joints)")
+    names = prior_doc.get("names")
+    if names is None:
+        return robot.check_q(np.asarray(pos, dtype=np.float64), field="positions")
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise ValueError("names: must be a list of joint names")
+    if len(names) != len(pos):
+        raise ValueError(f"positions: {len(pos)} values for {len(names)} names")
+    unknown = [n for n in names if n not in robot.joint_names]
+    if unknown:
+        raise ValueError(f"names: unknown joint {unknown[0]!r}; the robot's joints are {robot.joint_names}")
+    if len(set(names)) != len(names):
+        raise ValueError("names: a joint is listed twice")
+    missing = [n for n in robot.joint_names if n not in names]
+    if missing:
+        raise ValueError(
+            f"positions: expected {len(robot.joint_names)} values {robot.joint_names}, missing {missing}"
+        )
+    by_name = dict(zip(names, pos))
+    return robot.check_q(np.asarray([by_name[n] for n in robot.joint_names], dtype=np.float64), "positions")
+
+
+def read_T_cam_base(*docs: dict | None) -> tuple[np.ndarray, np.ndarray]:
+    """T_cam_base = (R, t) from the first document (joints prior, then camera JSON) that carries
+    `"T_cam_base": {"R": [[3x3]], "t": [x, y, z]}` (metres; x_cam = R·x_base + t). R must be a rotation
+    (RᵀR = I and det R = 1 to 1e-6). Raises ValueError naming T_cam_base when none has it or it is malformed."""
+    for d in docs:
+        if isinstance(d, dict) and d.get("T_cam_base") is not None:
+            T = d["T_cam_base"]
+            if not isinstance(T, dict) or "R" not in T or "t" not in T:
+                raise ValueError('T_cam_base: must be {"R": [[3x3]], "t": [x, y, z]} (metres)')
+            try:
+                R = np.asarray(T["R"], dtype=np.float64)
+                t = np.asarray(T["t"], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError("T_cam_base: R and t must be numbers") from None
+            if R.shape != (3, 3) or t.shape != (3,):
+                raise ValueError(f"T_cam_base: R must be 3x3 and t 3 long, got {R.shape} and {t.shape}")
+            if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+                raise ValueError("T_cam_base: must be finite")
+            if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(R) - 1) > 1e-6:
+                raise ValueError("T_cam_base.R: not a rotation matrix (R^T R = I, det R = 1)")
+            return R, t
+    raise ValueError(
+        'T_cam_base: a joint-angle prior needs the camera-to-base pose, as "T_cam_base": {"R": [[...]], "t": [...]}'
+        " (metres) in the prior file or the camera JSON"
+    )
+
+
+def error_model_from(doc: dict | None, default: KinematicErrorModel | None = None) -> KinematicErrorModel:
+    """An optional `"error_model": {"sigma_q": rad or [per joint], "sigma_R": rad, "sigma_t": m}` in a prior file."""
+    base = default or KinematicErrorModel()
+    e = (doc or {}).get("error_model")
+    if e is None:
+        return base
+    if not isinstance(e, dict) or set(e) - {"sigma_q", "sigma_R", "sigma_t"}:
+        raise ValueError("error_model: only sigma_q, sigma_R, sigma_t are known")
+    sq = e.get("sigma_q", base.sigma_q)
+    sq = tuple(float(v) for v in sq) if isinstance(sq, list) else float(sq)
+    sR, st = float(e.get("sigma_R", base.sigma_R)), float(e.get("sigma_t", base.sigma_t))
+    if min(np.min(sq), sR, st) < 0 or not np.all(np.isfinite([np.min(sq), sR, st])):
+        raise ValueError("error_model: sigmas must be finite and >= 0")
+    return KinematicErrorModel(sigma_q=sq, sigma_R=sR, sigma_t=st)
+
+
+def prior_from_joints(
+    prior_doc: dict,
+    robot: Robot,
+    keypoint_set,
+    K: np.ndarray,
+    R_cb: np.ndarray,
+    t_cb: np.ndarray,
+    model: KinematicErrorModel | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`--prior joints.json` → (prior_uv [K,2] px, prior_valid [K] bool, prior_cov [K,2,2] px²).
+
+    The joint vector is checked (joints_from_prior: wrong length, unknown names, NaN, beyond a limit by more than
+    0.01 rad are ValueErrors naming the joint); FK places each link keypoint in the base frame, T_cam_base =
+    (R_cb, t_cb) and the pinhole K project it, and the covariance is the first-order propagation of `model`
+    (prior_with_covariance). prior_valid is False for keypoints behind the camera (their uv is set to 0).
+    """
+    q = joints_from_prior(prior_doc, robot)
+    links, xyz = _links_xyz(keypoint_set)
+    K = np.asarray(K, dtype=np.float64)
+    R_cb, t_cb = np.asarray(R_cb, np.float64), np.asarray(t_cb, np.float64).ravel()
+    uv, cov = prior_with_covariance(robot, q, links, xyz, K, R_cb, t_cb, model or KinematicErrorModel())
+    z = (keypoints_in_base(robot, q, links, xyz) @ R_cb.T + t_cb)[:, 2]
+    valid = (z > 0) & np.all(np.isfinite(uv), axis=1)
+    return np.where(valid[:, None], uv, 0.0), valid, cov
+
+
+def joints_prior_from_files(prior_path, keypoints_path, K: np.ndarray, camera_path=None):
+    """What `keyloc predict --prior joints.json` needs: reads the prior file, the robot keypoint file (its
+    mesh.path is the URDF), the robot, T_cam_base (prior file first, then the camera JSON at camera_path) and
+    the optional error model. Returns (prior_uv, prior_valid, prior_cov, robot, link_keypoints, (R_cb, t_cb), q).
+    Raises ValueError (with the field) on any bad input."""
+    import json
+    from pathlib import Path
+
+    from scene_server.generate.robot_keypoints import load_link_keypoints
+    from scene_server.robot import load_robot
+
+    doc = json.loads(Path(prior_path).read_text())
+    cam = None
+    if camera_path is not None:
+        try:
+            cam = json.loads(Path(camera_path).read_text())
+        except ValueError:
+            cam = None  # a YAML/XML camera file carries no T_cam_base
+    ks, kps = load_link_keypoints(keypoints_path)
+    urdf = Path(ks.mesh.path)
+    if not urdf.is_absolute() and not urdf.exists():
+        urdf = Path(keypoints_path).parent / urdf
+    robot = load_robot(urdf)
+    R_cb, t_cb = read_T_cam_base(doc, cam)
+    model = error_model_from(doc)
+    uv, valid, cov = prior_from_joints(doc, robot, kps, K, R_cb, t_cb, model)
+    return uv, valid, cov, robot, kps, (R_cb, t_cb), joints_from_prior(doc, robot)

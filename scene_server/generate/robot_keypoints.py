@@ -82,3 +82,38 @@ def keypoint_set(robot: Robot, kps: list[LinkKeypoint], urdf_sha256: str):
         seeder=Seeder(method="joint_origins", n=len(kps), min_spacing_m=MIN_SEPARATION_M),
         frame="link",
     )
+
+
+def urdf_sha256(path) -> str:
+    """sha256 of the URDF file's bytes (the keypoint file's mesh.sha256 for a robot)."""
+    import hashlib
+    from pathlib import Path
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def load_link_keypoints(path):
+    """Read a robot keypoint-set file (`"frame": "link"`, every keypoint with a `link`).
+
+    The Generate flow's reader (keypoints_file.from_json) checks format, version, units and the canonical hash
+    but accepts only `"frame": "mesh"`; this reader runs it on the same document with the frame set aside, then
+    requires a link on every keypoint. Returns (KeypointSet, [LinkKeypoint]); mesh.path is the URDF.
+    Raises KeypointFileError (a ValueError).
+    """
+    import json
+    from pathlib import Path
+
+    from scene_server.generate.keypoints_file import KeypointFileError, from_json
+
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise KeypointFileError(f"{path}: cannot read JSON: {e}") from None
+    if not isinstance(d, dict) or d.get("frame") != "link":
+        raise KeypointFileError(f'{path}: a robot keypoint set has "frame": "link", got {d.get("frame")!r}')
+    ks = from_json({**d, "frame": "mesh"})
+    ks.frame = "link"
+    missing = [k.name for k in ks.keypoints if not k.link]
+    if missing:
+        raise KeypointFileError(f"{path}: keypoints {missing} name no link")
+    return ks, [LinkKeypoint(k.name, k.link, np.asarray(k.xyz, np.float64)) for k in ks.keypoints]
