@@ -114,3 +114,27 @@ def test_seed_returns_a_valid_keypoint_file(client, mesh_id, box_path, tmp_path)
     assert out.exists() and res["path"] == str(out)
     lm = load_mesh(box_path)
     assert surface_distance(lm.mesh, ks.xyz).max() < 1e-9
+
+
+def test_render_several_objects_and_project_behind_an_occluder(client, mesh_id):
+    """Two copies of the box, one behind the other: instance buffer, and the far one's front centre occluded."""
+    near = {"mesh_id": mesh_id, "R": R0.tolist(), "t": T0.tolist()}
+    far = {"mesh_id": mesh_id, "R": R0.tolist(), "t": [0.0, 0.0, 1.2]}
+    _, bufs = client.call(
+        "render",
+        {"objects": [near, far], "K": K_ASYM.tolist(), "width": W, "height": H, "options": {"rgb": False}},
+    )
+    inst = bufs["instance"]
+    assert inst[252, 300] == 1 and inst[252, 30] == 0 and set(np.unique(inst)) <= {0, 1, 2}
+    args = {
+        "mesh_id": mesh_id,
+        "K": K_ASYM.tolist(),
+        "R": R0.tolist(),
+        "t": [0.0, 0.0, 1.2],
+        "width": W,
+        "height": H,
+    }
+    res, _ = client.call("project", {**args, "points": [[0.0, 0.0, -0.05]], "others": [near]})
+    assert res["vis"] == [1]
+    res, _ = client.call("project", {**args, "points": [[0.0, 0.0, -0.05]]})
+    assert res["vis"] == [3]
