@@ -213,6 +213,28 @@ def test_predict_with_a_distorted_camera_undistorts_the_photo_first(tiny, scene_
     np.testing.assert_allclose(r["pose"]["t"], ref.t, atol=1e-9)
 
 
+def test_predict_with_a_prior_and_no_usable_keypoints_reports_no_pose(tiny, scene_service, nn_service):
+    tmp = tiny["dir"]
+    from scene_server.control.bop_reader import Dataset
+
+    ds = Dataset(tiny["ds"], "test")
+    fr = ds.frame(*ds.frames()[2])
+    (tmp / "prior.json").write_text(
+        json.dumps({"type": "pose", "R": fr.instances[0].R.tolist(), "t": fr.instances[0].t.tolist()})
+    )
+    out = _keyloc(
+        "predict", "--model", str(tiny["model"]), "--image", str(fr.rgb_path), "--camera", str(tiny["cam"]),
+        "--keypoints", str(tiny["kp"]), "--out", str(tmp / "none.json"), "--prior", str(tmp / "prior.json"),
+        "--min-score", "2", "--scene", scene_service, "--nn", nn_service,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stderr[-3000:]  # ran, but found no pose
+    r = json.loads((tmp / "none.json").read_text())
+    assert r["prior_used"] is True
+    assert r["pose"]["success"] is False and r["pose"]["R"] is None
+    assert "needs at least 4 keypoints, got 0" in r["pose"]["notes"][0]
+    assert not any(k["used"] for k in r["keypoints"])
+
+
 PVNET_C = np.array(
     [-0.0002315, 0.0020155, 0.0132825]
 )  # PVNet cat frame -> BOP obj_000006 frame (PROVENANCE.md)

@@ -274,6 +274,7 @@ class Predictor:
                 "total": decode_ms + 1e3 * (t3 - t0),
             },
             "covariance": nn.get("covariance"),
+            "prior_used": bool((nn.get("model") or {}).get("prior_used", prior_uv is not None)),
             "nn_timing_ms": nn.get("timing_ms"),
             "image_frame": "undistorted" if undistorted else "original",
             "K": camera.K.tolist(),
