@@ -3,12 +3,16 @@
 
 The image goes to the NN service (keypoints with covariances come back), the scene service solves PnP with the
 3D keypoints and K, and the result (CONTRACTS.md "predict result": keypoints, pose with cov6, timing_ms) is
-written to --out. --image may be a folder: every .png/.jpg/.jpeg in it is predicted, --out is then a folder
-of <stem>.json (and --overlay a folder of <stem>.png). --image may also be a BOP scene folder (with
-scene_camera.json and rgb/): each image then uses its own cam_K and --camera is not needed. --pnp takes "[ransac+]METHOD[+lm|+weighted]", METHOD one
-of epnp_iterative (default, DREAM: EPnP then ITERATIVE), iterative, epnp, sqpnp, p3p, ap3p, ippe, dls, upnp
-(dls and upnp run EPnP: OpenCV 5 removed them). Exit status: 0 with a pose, 2 when no pose was found (too few
-usable keypoints or a failed solve), 1 on errors.
+written to --out.
+
+Batch: --image may be a folder; every .png/.jpg/.jpeg in it is predicted, --out is then a folder of
+<stem>.json (and --overlay a folder of <stem>.png). A BOP scene folder (scene_camera.json and rgb/) works too:
+each image uses its own cam_K and --camera is not needed.
+
+--pnp takes "[ransac+]METHOD[+lm|+weighted]", METHOD one of epnp_iterative (default, DREAM: EPnP then
+ITERATIVE), iterative, epnp, sqpnp, p3p, ap3p, ippe, dls, upnp (dls and upnp run EPnP: OpenCV 5 removed them).
+
+Exit status: 0 with a pose, 2 when no pose was found (too few usable keypoints or a failed solve), 1 on errors.
 """
 
 from __future__ import annotations
