@@ -79,7 +79,7 @@ def bench_steps(args) -> dict:
         cfg,
         InputConfig(size, size),
         HeatmapSpec(4, 2.0 * 4),
-        TrainConfig(augment=True, batch_size=args.batch, bf16=args.bf16),
+        TrainConfig(augment=True, batch_size=args.batch, bf16=args.bf16, channels_last=args.channels_last),
     )
     frames = synth_frames(args.batch, seed=0, hw=(size, size))
     t0 = time.perf_counter()

@@ -158,3 +158,27 @@ def test_every_network_trains_and_predicts(cfg, frames):
     s = frames[0]
     p = t.predict_arrays(s.image, prior_uv=s.uv if t.model.uses_priors else None)
     assert p["uv"].shape == (4, 2) and np.all(np.isfinite(p["uv"]))
+
+
+def test_crop_mode_inference_box_comes_from_caller_or_prior_never_from_ground_truth():
+    from nn_server.augment import apply_affine
+    from nn_server.trainer import Sample
+
+    t = Trainer(TINY, InputConfig(64, 64, mode="crop", crop_pad=0.1), train_cfg=TrainConfig(augment=False))
+    img = np.zeros((240, 320, 3), np.uint8)
+    uv = np.array([[100.0, 50.0], [140.0, 90.0], [120.0, 70.0], [110.0, 60.0]])
+    a = t.prepare(Sample(img, uv, np.full(4, 3)), train=False).A
+    b = t.prepare(Sample(img, uv + 50, np.full(4, 3)), train=False).A
+    assert np.array_equal(a, b)  # GT keypoints do not move the inference crop
+    # no box and no prior: the whole image (its long side fills the input)
+    assert np.allclose(apply_affine(a, [[-0.5, 119.5], [319.5, 119.5]]), [[-0.5, 31.5], [63.5, 31.5]])
+    # a prior: its box, padded by 10 % per side, centred
+    prior = np.array([[100.0, 50.0], [140.0, 90.0], [100.0, 90.0], [140.0, 50.0]])
+    p = t.prepare(Sample(img, uv, np.full(4, 3), prior_uv=prior), train=False)
+    assert np.allclose(apply_affine(p.A, [[120.0, 70.0]]), [[31.5, 31.5]])
+    assert np.allclose(apply_affine(p.A, [[96.0, 70.0], [144.0, 70.0]])[:, 0], [-0.5, 63.5])
+    # the caller's box wins over the prior
+    c = t.prepare(
+        Sample(img, uv, np.full(4, 3), prior_uv=prior, box=np.array([0.0, 0.0, 60.0, 60.0])), train=False
+    )
+    assert np.allclose(apply_affine(c.A, [[30.0, 30.0]]), [[31.5, 31.5]])
