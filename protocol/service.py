@@ -234,8 +234,14 @@ class Service:
         poller = zmq.Poller()
         poller.register(self._sock, zmq.POLLIN)
         poller.register(self._done, zmq.POLLIN)
+        # A service started by a command or a test (KEYLOC_EXIT_WITH_PARENT=1) stops when that parent dies, so a
+        # killed test run or demo leaves no orphans holding ports and cores.
+        parent = os.getppid() if os.environ.get("KEYLOC_EXIT_WITH_PARENT") == "1" else None
         try:
             while not self._stop.is_set():
+                if parent is not None and os.getppid() != parent:
+                    log.warning("parent process %d is gone: shutting down", parent)
+                    break
                 events = dict(poller.poll(100))
                 if self._done in events:
                     self._finish_long()

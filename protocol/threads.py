@@ -39,4 +39,5 @@ def shared_machine_env(threads: int = 1) -> dict[str, str]:
     for var in _VARS:
         env[var] = str(threads)
     env.setdefault("PYOPENGL_PLATFORM", "egl")
+    env["KEYLOC_EXIT_WITH_PARENT"] = "1"  # see protocol/service.py
     return env

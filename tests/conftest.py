@@ -22,6 +22,8 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_N
     os.environ.setdefault(_var, "1")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# services started by tests stop when the test process dies (a killed run leaves no orphans)
+os.environ["KEYLOC_EXIT_WITH_PARENT"] = "1"
 
 
 def _find_shared_data() -> Path | None:
