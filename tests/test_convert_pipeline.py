@@ -7,7 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from scene_server.convert.pipeline import KeypointSet, PnPSpec, load_keypoint_set, load_prior
+from scene_server.convert.pipeline import (
+    COV_FLOOR_PX2,
+    KeypointSet,
+    PnPSpec,
+    floor_covariances,
+    load_keypoint_set,
+    load_prior,
+)
 from scene_server.generate.keypoints_file import Keypoint, MeshRef, save_keypoints
 from scene_server.generate.keypoints_file import KeypointSet as FileSet
 
@@ -78,3 +85,15 @@ def test_keypoint_set_file_is_read_with_its_hash_and_mesh_path(tmp_path):
     assert ks.names == ["a", "b"] and ks.sha256 == fs.sha256 and ks.scale_to_m == 0.001
     np.testing.assert_array_equal(ks.xyz, [[0.01, 0, 0], [0, 0.02, 0]])
     assert ks.mesh_path == tmp_path / "m.ply"
+
+
+def test_degenerate_covariances_are_floored_and_good_ones_kept():
+    good = np.array([[4.0, 1.0], [1.0, 2.0]])
+    singular = np.array([[4.0, 2.0], [2.0, 1.0]])  # rank 1
+    out, n = floor_covariances(np.stack([good, singular, np.zeros((2, 2))]))
+    assert n == 2
+    np.testing.assert_array_equal(out[0], good)
+    for c in out[1:]:
+        w = np.linalg.eigvalsh(c)
+        assert w.min() == pytest.approx(COV_FLOOR_PX2)
+    np.testing.assert_allclose(np.linalg.eigvalsh(out[1])[1], 5.0)  # the large axis is untouched

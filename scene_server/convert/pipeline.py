@@ -211,8 +211,10 @@ class Predictor:
         spec = spec or self.config.pnp
         args = {**spec.args(), "K": np.asarray(K, np.float64).tolist()}
         bufs = {"xyz": self.keypoints.xyz[used], "uv": uv[used]}
+        floored = 0
         if np.all(np.isfinite(cov[used])):
-            bufs["cov"] = np.ascontiguousarray(cov[used])
+            c, floored = floor_covariances(cov[used])
+            bufs["cov"] = c
         try:
             pose, _ = self.scene.call("solve_pnp", args, bufs)
         except RemoteError as e:
@@ -221,6 +223,10 @@ class Predictor:
             return _failed_pose(str(spec), [e.message])
         pose["inliers"] = [int(used[i]) for i in pose["inliers"]]
         pose.pop("residuals_px", None)
+        if floored:
+            pose.setdefault("notes", []).append(
+                f"{floored} keypoint covariance(s) were not positive definite; eigenvalues floored at {COV_FLOOR_PX2:.4g} px²"
+            )
         return pose
 
     # -- the whole flow
@@ -284,6 +290,23 @@ class Predictor:
             "mc": int(self.config.mc),
             "min_score": self.config.min_score,
         }
+
+
+COV_FLOOR_PX2 = 1.0 / 12.0  # the variance of a uniform one-pixel quantisation error
+
+
+def floor_covariances(cov: np.ndarray, floor: float = COV_FLOOR_PX2) -> tuple[np.ndarray, int]:
+    """Symmetrised 2x2 covariances with eigenvalues of at least `floor` (px²) where they were below it (a
+    degenerate covariance would make the weighted refinement and cov6 meaningless). Returns (cov, how many
+    were changed); positive definite ones above the floor are returned unchanged."""
+    cov = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
+    w, V = np.linalg.eigh(cov)
+    low = np.any(w < floor, axis=1)
+    if low.any():
+        w = np.maximum(w, floor)
+        cov = cov.copy()
+        cov[low] = (V[low] * w[low, None, :]) @ np.transpose(V[low], (0, 2, 1))
+    return np.ascontiguousarray(cov), int(low.sum())
 
 
 def _failed_pose(method: str, notes: list[str]) -> dict:
