@@ -58,6 +58,7 @@ class Service:
         self.name = name
         self.version = version
         self.started = time.monotonic()
+        self._parent = os.getppid()  # read before READY is printed: the parent may die right after it
         self.ops: dict[str, _Op] = {}
         self.info_extra = info_extra
         self._stop = threading.Event()
@@ -236,7 +237,7 @@ class Service:
         poller.register(self._done, zmq.POLLIN)
         # A service started by a command or a test (KEYLOC_EXIT_WITH_PARENT=1) stops when that parent dies, so a
         # killed test run or demo leaves no orphans holding ports and cores.
-        parent = os.getppid() if os.environ.get("KEYLOC_EXIT_WITH_PARENT") == "1" else None
+        parent = self._parent if os.environ.get("KEYLOC_EXIT_WITH_PARENT") == "1" else None
         try:
             while not self._stop.is_set():
                 if parent is not None and os.getppid() != parent:

@@ -151,14 +151,19 @@ def test_ping_and_info_answer_at_once_while_a_long_op_runs_and_a_second_long_op_
 
 def test_a_service_started_for_a_process_stops_when_that_process_dies():
     launcher = (
-        "import os, sys; sys.path.insert(0, %r)\n"
+        f"import os, sys; sys.path.insert(0, {str(REPO)!r})\n"
         "from tests.conftest import start_service\n"
         "sp = start_service('scene_server')\n"
         "print(sp.proc.pid, flush=True)\n"
         "os._exit(0)  # dies without stopping its service\n"
-    ) % str(REPO)
+    )
     out = subprocess.run(
-        [sys.executable, "-c", launcher], capture_output=True, text=True, timeout=60, cwd=REPO
+        [sys.executable, "-c", launcher],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        timeout=60,
+        cwd=REPO,
     )
     pid = int(out.stdout.strip().splitlines()[-1])
     deadline = time.monotonic() + 10
