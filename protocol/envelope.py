@@ -506,8 +506,8 @@ def _decode_buffers(descs: list, frames: Sequence[memoryview], originals: Sequen
     return buffers, raw
 
 
-def decode_request(frames: Sequence[Any]) -> Message:
-    """Frames of a request -> Message. Raises OpError (with `.branch`) on any violation."""
+def _decode(frames: Sequence[Any], check_header) -> Message:
+    """The steps requests and replies share: frame count, header, `check_header(header)`, then the buffers."""
     if len(frames) == 0:
         raise _reject("bad_request", DecodeBranch.NO_FRAMES, "empty message", "header")
     if len(frames) > MAX_FRAMES:
@@ -518,11 +518,7 @@ def decode_request(frames: Sequence[Any]) -> Message:
             "buffers",
         )
     views = [_frame_view(f) for f in frames]
-    header = parse_header(views[0])
-    _check_common(header, REQUEST_KEYS)
-    args = header.setdefault("args", {})
-    if not isinstance(args, dict):
-        raise _reject("bad_request", DecodeBranch.ARGS_NOT_OBJECT, "args must be a JSON object", "args")
+    header = check_header(parse_header(views[0]))
     descs = header.setdefault("buffers", [])
     if not isinstance(descs, list):
         raise _reject("bad_request", DecodeBranch.BUFFERS_NOT_LIST, "buffers must be a list", "buffers")
@@ -530,16 +526,16 @@ def decode_request(frames: Sequence[Any]) -> Message:
     return Message(header=header, buffers=buffers, raw=raw)
 
 
-def decode_reply(frames: Sequence[Any]) -> Message:
-    """Frames of a reply -> Message. Raises OpError on violations (the client reports them as protocol errors)."""
-    if len(frames) == 0:
-        raise _reject("bad_request", DecodeBranch.NO_FRAMES, "empty reply", "header")
-    if len(frames) > MAX_FRAMES:
-        raise _reject("too_large", DecodeBranch.TOO_MANY_FRAMES, "too many frames", "buffers")
-    views = [_frame_view(f) for f in frames]
-    header = parse_header(views[0])
-    if "op" in header and header["op"] is None or "id" in header and header["id"] is None:
-        # errors about undecodable requests carry null op/id
+def _check_request(header: dict) -> dict:
+    _check_common(header, REQUEST_KEYS)
+    if not isinstance(header.setdefault("args", {}), dict):
+        raise _reject("bad_request", DecodeBranch.ARGS_NOT_OBJECT, "args must be a JSON object", "args")
+    return header
+
+
+def _check_reply(header: dict) -> dict:
+    if header.get("op", "") is None or header.get("id", "") is None:
+        # an error about an undecodable request carries null op/id
         header = {**header, "op": header.get("op") or "?", "id": header.get("id") or "?"}
     _check_common(header, REPLY_KEYS)
     ok = header.get("ok")
@@ -551,11 +547,17 @@ def decode_reply(frames: Sequence[Any]) -> Message:
             raise _reject("bad_request", DecodeBranch.REPLY_FIELDS, "error must be an object", "error")
     else:
         raise _reject("bad_request", DecodeBranch.REPLY_FIELDS, "ok must be true or false", "ok")
-    descs = header.setdefault("buffers", [])
-    if not isinstance(descs, list):
-        raise _reject("bad_request", DecodeBranch.BUFFERS_NOT_LIST, "buffers must be a list", "buffers")
-    buffers, raw = _decode_buffers(descs, views[1:], frames[1:])
-    return Message(header=header, buffers=buffers, raw=raw)
+    return header
+
+
+def decode_request(frames: Sequence[Any]) -> Message:
+    """Frames of a request -> Message. Raises OpError (with `.branch`) on any violation."""
+    return _decode(frames, _check_request)
+
+
+def decode_reply(frames: Sequence[Any]) -> Message:
+    """Frames of a reply -> Message. Raises OpError on violations (the client reports them as protocol errors)."""
+    return _decode(frames, _check_reply)
 
 
 def frames_nbytes(frames: Iterable[Any]) -> int:
