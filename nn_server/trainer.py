@@ -10,7 +10,8 @@ Input handling (InputConfig, stored in the checkpoint):
 - normalize: ImageNet mean/std normalisation (off by default; the thesis found raw images better on real data).
 
 Device: CUDA when available, else CPU. On CPU the default ("auto") uses channels_last and bf16 autocast when the
-CPU has native bf16 (AVX512-BF16/AMX), checked once by running a convolution; anything failing falls back to fp32.
+CPU has native bf16 (AVX512-BF16/AMX), checked once by running a convolution; otherwise it falls back to fp32 in
+NCHW (channels_last alone is slower in fp32 on this CPU).
 """
 
 from __future__ import annotations
@@ -224,10 +225,14 @@ class Trainer:
         else:
             self.device = torch.device(tc.device)
         self.model.to(self.device)
-        self.channels_last = tc.channels_last in ("on", "auto")
+        self.bf16 = tc.bf16 == "on" or (tc.bf16 == "auto" and bf16_supported(self.device))
+        # auto: channels_last with bf16 (or on CUDA). Measured here (bench/train.py, 1 thread, 256-feature
+        # hourglass, 256x256, batch 8): fp32 NCHW 10.3 s/step, fp32 channels_last 15.3 s, bf16 channels_last 3.4 s.
+        self.channels_last = tc.channels_last == "on" or (
+            tc.channels_last == "auto" and (self.bf16 or self.device.type == "cuda")
+        )
         if self.channels_last:
             self.model.to(memory_format=torch.channels_last)
-        self.bf16 = tc.bf16 == "on" or (tc.bf16 == "auto" and bf16_supported(self.device))
         self.train_module: torch.nn.Module = self.model  # DistributedDataParallel(model) under torchrun
         if tc.optimizer == "adam":
             self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
