@@ -150,6 +150,9 @@ def test_dataset_joint_angles_read_back_equal_those_written(panda, kps, tmp_path
         assert np.allclose(f.instances[0].R, p.R, atol=1e-12) and np.allclose(
             f.instances[0].t, p.t, atol=1e-12
         )
+    # no rigid prior pose (readers would project link-frame keypoints with it); the robot's is in scene_joints
+    assert json.loads((tmp_path / "ds" / "train" / "000000" / "scene_prior.json").read_text())["0"] == []
+    assert f.instances[0].prior_R is None
     ks, link_kps = load_link_keypoints(tmp_path / "ds" / "keypoints" / "obj_000001.json")
     assert [k.link for k in link_kps] == [k.link for k in kps]
     # a rerun renders nothing new

@@ -21,8 +21,9 @@ the link-id rule of control/robot_frames.py (3 visible: its own or an adjacent l
 2 self-occluded: another link; 1 occluded: a distractor; 0 outside the image).
 
 `generate_robot_dataset` writes frames with the BOP writer (control/bop_writer.py): scene_gt holds T_cam_base
-as cam_R_m2c/cam_t_m2c (mm), scene_kp the keypoints, scene_prior the perturbed T_cam_base, and the
-extension file scene_joints.json the joint angles (docs/readme/robots.md).
+as cam_R_m2c/cam_t_m2c (mm), scene_kp the keypoints, and the extension file scene_joints.json the joint angles,
+the perturbed T_cam_base and the FK prior (docs/readme/robots.md). scene_prior.json stays empty: readers of rigid
+datasets project the keypoint xyz with it, which for link-frame keypoints would be wrong.
 """
 
 from __future__ import annotations
@@ -432,7 +433,6 @@ def to_frame_gt(gt: RobotFrameGT, obj_id: int = ROBOT_OBJ_ID):
     from .groundtruth import FrameGT, InstanceGT, bbox_from_mask
 
     R, t = gt.params.pose()
-    Rp, tp = gt.params.prior_pose()
     n_all = int(gt.mask.sum())
     n_vis = int(gt.mask_visib.sum())
     inst = InstanceGT(
@@ -450,8 +450,10 @@ def to_frame_gt(gt: RobotFrameGT, obj_id: int = ROBOT_OBJ_ID):
         uv=gt.uv,
         z_m=gt.z_m,
         vis=gt.vis,
-        prior_R=Rp,
-        prior_t=tp,
+        # no scene_prior entry: a rigid reader would project the link-frame keypoints with it; the robot's
+        # prior (joints and camera) lives in scene_joints.json
+        prior_R=None,
+        prior_t=None,
         prior_uv=gt.prior_uv,
         prior_valid=gt.prior_valid,
     )
@@ -624,7 +626,7 @@ def generate_robot_dataset(
                 "3": "visible (its own link, an adjacent link or nothing at its pixel)",
             },
         },
-        "units": {"scene_gt": "mm", "scene_prior": "mm", "models": "mm", "scene_kp.z_m": "m",
+        "units": {"scene_gt": "mm", "models": "mm", "scene_kp.z_m": "m",
                   "keypoints": "m, link frames", JOINTS_FILE: "rad, m, px"},
         "depth_scale": DEPTH_SCALE,
     }  # fmt: skip
@@ -652,3 +654,29 @@ def generate_robot_dataset(
         writer.rebuild_scene(s)
         _rebuild_joints(writer, s)
     return {"out": str(out), "n_frames": n, "rendered": len(pending), "scenes": scenes, "tip": tip}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m scene_server.control.robot_generate --urdf panda.urdf --tip panda_hand -n 100 --out DIR"""
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Render a randomized robot dataset (BOP + scene_joints.json).")
+    ap.add_argument("--urdf", required=True)
+    ap.add_argument("--tip", default=None, help="last link of the keypoint chain (Panda: panda_hand)")
+    ap.add_argument("-n", type=int, required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--config", default=None, help="JSON file with RobotGenerateConfig fields")
+    ap.add_argument("--split", default="train")
+    args = ap.parse_args(argv)
+    cfg = RobotGenerateConfig.from_json(json.loads(Path(args.config).read_text())) if args.config else None
+    res = generate_robot_dataset(args.urdf, args.n, args.out, seed=args.seed, config=cfg, tip=args.tip,
+                                 split=args.split)  # fmt: skip
+    print(
+        f"wrote {res['out']} ({res['n_frames']} frames, {res['rendered']} rendered, keypoints to {res['tip']})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
