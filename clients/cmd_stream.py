@@ -34,6 +34,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--mix", default=None, help="keyloc dataset whose frames are mixed into the stream")
     p.add_argument("--mix-fraction", type=float, default=0.0, help="fraction of frames taken from --mix")
+    p.add_argument(
+        "--nn-config",
+        default=None,
+        help="JSON file with the NN service's model_config, input, heatmap, train and stream settings "
+        "(used when the stream creates the model; see docs/ops/train_frame.md)",
+    )
     p.add_argument("--save-every", type=float, default=300.0, help="seconds between checkpoints")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument(

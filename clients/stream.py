@@ -526,6 +526,11 @@ def _run(opts: StreamOptions, nn_ep: str, kp_json: dict, kp_xyz: np.ndarray, cfg
 
 
 def options_from_args(args, config) -> StreamOptions:
+    import json
+
+    train_args = json.loads(Path(args.nn_config).read_text()) if getattr(args, "nn_config", None) else {}
+    if not isinstance(train_args, dict):
+        raise StreamError(f"{args.nn_config}: must hold a JSON object")
     return StreamOptions(
         mesh=args.mesh,
         keypoints=args.keypoints,
@@ -541,6 +546,7 @@ def options_from_args(args, config) -> StreamOptions:
         mix_fraction=args.mix_fraction,
         save_every_s=args.save_every,
         progress=not args.no_progress,
+        train_args=train_args,
     )
 
 

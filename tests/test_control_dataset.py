@@ -254,3 +254,33 @@ def test_unfinished_frame_is_not_listed(inputs, reference, tmp_path):
     assert (0, 5) not in ds.frames() and len(ds) == N - 1
     for name in ("scene_gt.json", "scene_kp.json", "scene_gt_info.json", "scene_camera.json"):
         assert "5" not in json.loads((out / "train" / "000000" / name).read_text())
+
+
+def test_stream_mixes_in_saved_frames_by_seed_and_index(inputs, reference):
+    from clients.stream import StreamJob, _mix_source, _mixed_frame
+
+    job = StreamJob(
+        mesh_path=str(inputs["mesh"]),
+        units="m",
+        keypoints_xyz=inputs["xyz"].tolist(),
+        config={},
+        seed=3,
+        nn_endpoint="",
+        mix_dataset=str(reference),
+        mix_fraction=0.4,
+    )
+    mix = _mix_source(job)
+    picks = [_mixed_frame(job, mix, i) for i in range(200)]
+    assert [p is None for p in picks] == [_mixed_frame(job, mix, i) is None for i in range(200)]
+    n_mixed = sum(p is not None for p in picks)
+    assert 50 <= n_mixed <= 110
+    ds = Dataset(reference)
+    for p in picks:
+        if p is None:
+            continue
+        frame_id, K, uv, vis, image, prior = p
+        _, s, i, _ = frame_id.split(":")
+        f = ds.frame(int(s), int(i))
+        assert np.array_equal(uv, f.instances[0].uv) and np.array_equal(vis, f.instances[0].vis)
+        assert np.array_equal(image, ds.load_rgb(f)) and np.array_equal(K, f.K)
+        assert prior is not None and prior[0].shape == uv.shape
