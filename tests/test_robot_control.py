@@ -300,3 +300,32 @@ def test_a_joint_prior_file_round_trip_for_predict(panda, kps, tmp_path):
     prior_path.write_text(json.dumps({"type": "joints", "names": panda.joint_names, "positions": bad}))
     with pytest.raises(ValueError, match="panda_joint1"):
         joints_prior_from_files(prior_path, kp_path, K, cam_path)
+
+
+def test_joints_without_T_cam_base_give_no_prior_but_fk_points_for_camera_to_base(panda, kps, tmp_path):
+    """DREAM's case: joint angles but no calibration. PnP of the keypoints against robot_inputs' base-frame FK
+    points (what the predict pipeline's PnP receives as its model points) recovers T_cam_base."""
+    from scene_server.convert.pnp import solve_pnp
+    from scene_server.convert.refine import pose_delta
+    from scene_server.convert.robot import fused_keypoints, robot_inputs
+    from scene_server.generate.robot_keypoints import keypoint_set, urdf_sha256
+
+    K, R, t = _camera()
+    kp_path = tmp_path / "kp.json"
+    kp_path.write_text(json.dumps(keypoint_set(panda, kps, urdf_sha256(panda.urdf_path)).to_json()))
+    prior_path = tmp_path / "joints.json"
+    q = [0.3, -0.5, 0.2, -2.0, 0.4, 1.9, 0.5, 0.02]
+    prior_path.write_text(json.dumps({"type": "joints", "positions": q}))
+    r = robot_inputs(prior_path, kp_path, K)
+    assert r.T_cam_base is None and r.prior_uv is None and len(r.names) == 7
+    uv = project_keypoints(panda, np.asarray(q), [k.link for k in kps], np.zeros((7, 3)), K, R, t)
+    res = solve_pnp(r.xyz_base, uv, K, method="sqpnp")
+    d = pose_delta(res.R, res.t, R, t)
+    assert np.abs(d).max() < 1e-6
+    # fusion: equal Gaussians meet halfway; an invalid prior leaves the detection as it is
+    cov = np.tile(np.eye(2) * 4.0, (7, 1, 1))
+    valid = np.ones(7, bool)
+    valid[0] = False
+    fused = fused_keypoints(r.names, uv + 2.0, cov, valid, uv, cov)
+    assert np.allclose(fused[1]["uv"], uv[1] + 1.0) and np.allclose(fused[1]["cov"], np.eye(2) * 2.0)
+    assert np.allclose(fused[0]["uv"], uv[0]) and np.allclose(fused[0]["cov"], cov[0])

@@ -258,30 +258,81 @@ def prior_from_joints(
     return np.where(valid[:, None], uv, 0.0), valid, cov
 
 
-def joints_prior_from_files(prior_path, keypoints_path, K: np.ndarray, camera_path=None):
-    """What `keyloc predict --prior joints.json` needs: reads the prior file, the robot keypoint file (its
-    mesh.path is the URDF), the robot, T_cam_base (prior file first, then the camera JSON at camera_path) and
-    the optional error model. Returns (prior_uv, prior_valid, prior_cov, robot, link_keypoints, (R_cb, t_cb), q).
-    Raises ValueError (with the field) on any bad input."""
+@dataclass
+class RobotInputs:
+    """What `keyloc predict` needs for a robot: the robot, its link keypoints, the checked joint vector, the
+    keypoints' FK positions in the base frame (PnP against them gives T_cam_base), and, when T_cam_base is known,
+    the FK prior with its covariances."""
+
+    robot: Robot
+    keypoints: list  # LinkKeypoint
+    names: list[str]
+    sha256: str  # the keypoint set's canonical hash (what checkpoints store)
+    q: np.ndarray
+    xyz_base: np.ndarray  # [K,3] m
+    T_cam_base: tuple[np.ndarray, np.ndarray] | None
+    model: KinematicErrorModel
+    prior_uv: np.ndarray | None = None
+    prior_valid: np.ndarray | None = None
+    prior_cov: np.ndarray | None = None
+
+
+def robot_inputs(prior_path, keypoints_path, K: np.ndarray, camera_path=None) -> RobotInputs:
+    """Read `--prior joints.json`, the robot keypoint file (its mesh.path is the URDF, relative paths resolved
+    against the current folder, then the file's folder) and, optionally, T_cam_base (prior file first, then the
+    camera JSON at camera_path). Without T_cam_base there is no prior (a ROKED/DREAM run), but the joints still
+    give the FK positions for camera_to_base. Raises ValueError naming the field on any bad input."""
     import json
     from pathlib import Path
 
     from scene_server.generate.robot_keypoints import load_link_keypoints
     from scene_server.robot import load_robot
 
-    doc = json.loads(Path(prior_path).read_text())
+    try:
+        doc = json.loads(Path(prior_path).read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{prior_path}: cannot read the prior: {e}") from None
     cam = None
     if camera_path is not None:
         try:
             cam = json.loads(Path(camera_path).read_text())
-        except ValueError:
+        except (OSError, ValueError):
             cam = None  # a YAML/XML camera file carries no T_cam_base
     ks, kps = load_link_keypoints(keypoints_path)
     urdf = Path(ks.mesh.path)
     if not urdf.is_absolute() and not urdf.exists():
         urdf = Path(keypoints_path).parent / urdf
     robot = load_robot(urdf)
-    R_cb, t_cb = read_T_cam_base(doc, cam)
+    q = joints_from_prior(doc, robot)
+    links, xyz = _links_xyz(kps)
     model = error_model_from(doc)
-    uv, valid, cov = prior_from_joints(doc, robot, kps, K, R_cb, t_cb, model)
-    return uv, valid, cov, robot, kps, (R_cb, t_cb), joints_from_prior(doc, robot)
+    out = RobotInputs(robot, kps, [k.name for k in kps], ks.sha256, q, keypoints_in_base(robot, q, links, xyz),
+                      None, model)  # fmt: skip
+    has_T = any(isinstance(d, dict) and d.get("T_cam_base") is not None for d in (doc, cam))
+    if has_T:
+        R_cb, t_cb = read_T_cam_base(doc, cam)
+        out.T_cam_base = (R_cb, t_cb)
+        out.prior_uv, out.prior_valid, out.prior_cov = prior_from_joints(
+            doc, robot, kps, K, R_cb, t_cb, model
+        )
+    return out
+
+
+def fused_keypoints(names: list[str], prior_uv, prior_cov, prior_valid, uv_det, cov_det) -> list[dict]:
+    """The `fused` list of a robot predict result: per keypoint {"name", "uv", "cov" (px²)}, the Gaussian product
+    of the FK prior and the detection (fuse; keypoints treated as independent), the detection alone where the
+    prior is invalid."""
+    uv_det, cov_det = np.asarray(uv_det, np.float64), np.asarray(cov_det, np.float64)
+    uv, cov = fuse(np.asarray(prior_uv, np.float64), np.asarray(prior_cov, np.float64), uv_det, cov_det)
+    ok = np.asarray(prior_valid, bool)
+    uv, cov = np.where(ok[:, None], uv, uv_det), np.where(ok[:, None, None], cov, cov_det)
+    return [{"name": n, "uv": uv[i].tolist(), "cov": cov[i].tolist()} for i, n in enumerate(names)]
+
+
+def joints_prior_from_files(prior_path, keypoints_path, K: np.ndarray, camera_path=None):
+    """robot_inputs, requiring T_cam_base: (prior_uv, prior_valid, prior_cov, robot, link_keypoints,
+    (R_cb, t_cb), q)."""
+    r = robot_inputs(prior_path, keypoints_path, K, camera_path)
+    if r.T_cam_base is None:
+        read_T_cam_base()  # raises the ValueError that says where T_cam_base goes
+    return r.prior_uv, r.prior_valid, r.prior_cov, r.robot, r.keypoints, r.T_cam_base, r.q
