@@ -471,7 +471,11 @@ class Trainer:
         return {"uv": uv, "score": score[0], "cov": cov, "A": p.A, "heatmaps": heat, "x": x}
 
     def evaluate(self, samples: list[Sample], thresholds: tuple = (2.0, 5.0)) -> dict:
-        """PCK@t px (image px) over the visible (vis = 3) keypoints, plus mean/median error and count."""
+        """PCK@t px (image px) over the visible (vis = 3) keypoints, plus mean/median error and count.
+
+        Inference input rule throughout; in crop mode a sample's `box` acts as the caller's box (for dataset
+        validation: the annotated box, i.e. an oracle detector, so that PCK measures the keypoint network).
+        """
         errs = []
         for s in samples:
             r = self.predict_arrays(s.image, s.prior_uv, s.prior_valid, s.box)

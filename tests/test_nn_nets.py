@@ -58,21 +58,18 @@ def test_roked_encoder_is_2048_channels_at_one_sixteenth():
     assert f.shape == (1, 2048, 8, 10)
 
 
-@pytest.mark.parametrize("name", ["roked", "dream", "hourglass", "resnet_reg"])
+@pytest.mark.parametrize("name", ["roked", "dream", "resnet_reg"])
 def test_pk_extra_input_filters_start_at_zero(name):
+    # torchvision encoders: widened conv1, extra filters zero, so the prior channels cannot change the output yet
     m = build_model({"name": name, "num_keypoints": 4, "prior_channels": True}).eval()
     x = torch.rand(1, 3 + 4, 64, 64)
     x2 = x.clone()
     x2[:, 3:] = torch.rand(1, 4, 64, 64)
     conv = next(mod for mod in m.modules() if isinstance(mod, torch.nn.Conv2d))
-    if name == "hourglass":
-        return  # trained from scratch: its stem is randomly initialised over all channels
-    assert conv.weight[:, 3:].abs().max() == 0
+    assert conv.in_channels == 7 and conv.weight[:, 3:].abs().max() == 0
+    key = "uv" if name == "resnet_reg" else "heatmaps"
     with torch.no_grad():
-        assert torch.equal(
-            m(x)["heatmaps" if name != "resnet_reg" else "uv"][-1],
-            m(x2)["heatmaps" if name != "resnet_reg" else "uv"][-1],
-        )
+        assert torch.equal(m(x)[key][-1], m(x2)[key][-1])
 
 
 @pytest.mark.parametrize("name", ["hourglass", "roked", "resnet_reg"])

@@ -59,12 +59,11 @@ def _losses(csv_path):
 def test_kill_9_then_resume_continues_with_the_uninterrupted_losses(dataset, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "KEYLOC_THREADS": "1"}
     ref_out = tmp_path / "ref" / "m.ckpt"
-    subprocess.run(_cmd(dataset, ref_out), cwd=REPO, env=env, check=True, capture_output=True, timeout=300)
-    ref = _losses(ref_out.with_suffix(".csv"))
-    assert sorted(ref) == list(range(1, STEPS + 1))
-    assert (ref_out.with_suffix(".png")).stat().st_size > 0
-
     out = tmp_path / "run" / "m.ckpt"
+    # the uninterrupted reference and the run to be killed go side by side (independent, 1 thread each)
+    ref_p = subprocess.Popen(
+        _cmd(dataset, ref_out), cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     p = subprocess.Popen(
         _cmd(dataset, out), cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
@@ -75,6 +74,10 @@ def test_kill_9_then_resume_continues_with_the_uninterrupted_losses(dataset, tmp
         time.sleep(0.02)
     p.send_signal(signal.SIGKILL)
     p.wait()
+    assert ref_p.wait(timeout=300) == 0, ref_p.stderr.read()
+    ref = _losses(ref_out.with_suffix(".csv"))
+    assert sorted(ref) == list(range(1, STEPS + 1))
+    assert (ref_out.with_suffix(".png")).stat().st_size > 0
     ck = C.load_checkpoint(out)  # never a half-written file
     c = ck["step"]
     assert 5 <= c <= STEPS - 10

@@ -25,7 +25,7 @@ def _train(frames, steps, **tc):
         TINY,
         InputConfig(64, 64),
         HeatmapSpec(4, 6.0),
-        TrainConfig(**{"augment": False, "lr": 2e-3, "schedule": "cosine", "total_steps": steps, **tc}),
+        TrainConfig(**{"augment": False, "lr": 3e-3, "schedule": "cosine", "total_steps": steps, **tc}),
     )
     rng = np.random.default_rng(0)
     for _ in range(steps):
@@ -40,7 +40,7 @@ def frames():
 
 @pytest.fixture(scope="module")
 def fp32_trained(frames):
-    return _train(frames, 220, bf16="off")
+    return _train(frames, 150, bf16="off")
 
 
 def test_tiny_model_reaches_pck2_on_its_visible_training_keypoints(fp32_trained, frames):
@@ -63,7 +63,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(fp32_trained, frames,
     path = fp32_trained.save(tmp_path / "m.ckpt")
     assert not (tmp_path / "m.ckpt.tmp").exists()
     ck = C.load_checkpoint(path)
-    assert ck["format"] == "keyloc.ckpt" and ck["step"] == 220
+    assert ck["format"] == "keyloc.ckpt" and ck["step"] == 150
     assert ck["input"] == {"height": 64, "width": 64, "mode": "full", "crop_pad": 0.15, "normalize": False}
     assert ck["heatmap"] == {"stride": 4, "sigma_px": 6.0, "decoder": "dark"}
     assert ck["rng_state"]["torch"].dtype == torch.uint8
