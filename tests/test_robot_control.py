@@ -329,3 +329,20 @@ def test_joints_without_T_cam_base_give_no_prior_but_fk_points_for_camera_to_bas
     fused = fused_keypoints(r.names, uv + 2.0, cov, valid, uv, cov)
     assert np.allclose(fused[1]["uv"], uv[1] + 1.0) and np.allclose(fused[1]["cov"], np.eye(2) * 2.0)
     assert np.allclose(fused[0]["uv"], uv[0]) and np.allclose(fused[0]["cov"], cov[0])
+
+
+@pytest.mark.slow
+def test_decimated_visual_meshes_render_the_same_arm_as_the_collision_meshes(panda, kps):
+    """The decimated visuals (~2k faces per mesh; loading the ~400k-vertex .dae files takes seconds) and the
+    collision meshes cover nearly the same pixels at one frame."""
+    from scene_server.render import Renderer
+
+    cfg = RobotGenerateConfig(**SMALL, scene={"n_distractors_range": [0, 0], "occluder_probability": 0.0})
+    p = sample_robot_frame(cfg, panda, kps, 2, 0)
+    vis_meshes = panda.link_meshes("visual", max_faces=2000)
+    assert all(len(m.faces) <= 2000 for items in vis_meshes.values() for m, _ in items)
+    with Renderer(cfg.width, cfg.height) as r:
+        a = render_robot_frame(r, p, panda, vis_meshes, kps).mask
+        b = render_robot_frame(r, p, panda, panda.link_meshes("collision"), kps).mask
+    iou = (a & b).sum() / (a | b).sum()
+    assert iou > 0.7
