@@ -122,6 +122,27 @@ def test_stream_trains_on_what_it_sends(obj, service_factory):
     assert good >= total / 2, f"{good}/{total} visible keypoints within 4 px"
     assert good > const_good, "no better than predicting each keypoint's mean position"
 
+    # a restarted service: the same command resumes from the checkpoint it saved
+    saved_step = s["saved"]["step"]
+    nn2 = service_factory("nn_server")
+    s2 = stream(
+        StreamOptions(
+            mesh=str(mesh),
+            keypoints=str(kp),
+            out=str(out),
+            frames=4,
+            workers=1,
+            units="m",
+            config=cfg,
+            nn=nn2.endpoint,
+            train_args=TINY,
+            save_every_s=1e9,
+            progress=False,
+        )
+    )
+    assert s2["resumed"] and s2["status"]["step"] >= saved_step > 0
+    assert s2["status"]["ring"]["size"] == 4  # the ring starts empty: it is not persisted
+
 
 def test_nn_service_killed_mid_stream_is_reported(obj, service_factory):
     import threading
