@@ -147,21 +147,22 @@ class Prepared:
     A: np.ndarray  # 2x3 image px -> input px
 
 
-def bf16_supported(device: torch.device) -> bool:
-    """Native bf16 convolution works here (CUDA with bf16, or a CPU with AVX512-BF16/AMX)."""
+def bf16_supported(device: torch.device, cpu_flags: str | None = None) -> bool:
+    """Native bf16 convolution works here (CUDA with bf16, or a CPU with AVX512-BF16/AMX: its flags, then a
+    real autocast convolution). Any failure means no (the trainer then runs fp32)."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     try:
-        cap = torch.backends.cpu.get_cpu_capability()
-        with open("/proc/cpuinfo") as f:
-            flags = f.read()
-        if "avx512_bf16" not in flags and "amx_bf16" not in flags:
+        if cpu_flags is None:
+            with open("/proc/cpuinfo") as f:
+                cpu_flags = f.read()
+        if "avx512_bf16" not in cpu_flags and "amx_bf16" not in cpu_flags:
             return False
         x = torch.randn(1, 4, 8, 8)
         conv = torch.nn.Conv2d(4, 4, 3, padding=1)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             y = conv(x)
-        return y.dtype == torch.bfloat16 and cap != "DEFAULT"
+        return y.dtype == torch.bfloat16 and torch.backends.cpu.get_cpu_capability() != "DEFAULT"
     except Exception:
         return False
 

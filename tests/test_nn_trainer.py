@@ -182,3 +182,13 @@ def test_crop_mode_inference_box_comes_from_caller_or_prior_never_from_ground_tr
         Sample(img, uv, np.full(4, 3), prior_uv=prior, box=np.array([0.0, 0.0, 60.0, 60.0])), train=False
     )
     assert np.allclose(apply_affine(c.A, [[30.0, 30.0]]), [[31.5, 31.5]])
+
+
+def test_bf16_is_off_without_cpu_support_and_the_trainer_then_runs_fp32():
+    from nn_server.trainer import bf16_supported
+
+    assert bf16_supported(torch.device("cpu"), cpu_flags="fpu sse avx2 fma") is False
+    t = Trainer(TINY, InputConfig(64, 64), train_cfg=TrainConfig(bf16="off", augment=False))
+    assert not t.bf16 and not t.channels_last  # fp32 in NCHW, the faster fp32 layout here
+    out = t.forward_eval(torch.rand(1, 3, 64, 64))
+    assert out["heatmaps"][-1].dtype == torch.float32
