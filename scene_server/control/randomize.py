@@ -92,11 +92,11 @@ class RandomizationConfig:
     light_cone_deg: float = 70.0
     # intensity of a directional light; point and spot lights get intensity * distance^2 so that they light
     # the object about as brightly
-    light_intensity_range: tuple[float, float] = (1.0, 4.0)
+    light_intensity_range: tuple[float, float] = (0.7, 2.5)
     light_distance_range_diameters: tuple[float, float] = (2.0, 6.0)
     # colour = (1 - s) * white + s * random rgb, s ~ U[0, light_color_saturation]
     light_color_saturation: float = 0.3
-    ambient_range: tuple[float, float] = (0.1, 0.5)
+    ambient_range: tuple[float, float] = (0.05, 0.35)
 
     # distractors: anywhere in view, not intersecting the object's sphere
     n_distractors_range: tuple[int, int] = (0, 3)
