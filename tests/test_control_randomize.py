@@ -105,3 +105,18 @@ def test_photo_backgrounds_sample_folders_evenly(shared_data):
             assert img.shape == (150, 200, 3)
     assert len(folders) >= len(groups) - 1
     assert max(folders.values()) < 150 * 3 / len(groups)
+
+
+def test_render_workers_never_import_torch():
+    # torch's compiler stack crashes when imported into a process that has Mesa's LLVM loaded (seen in
+    # bench/stream.py), and torch's threads would compete with llvmpipe: workers must stay torch-free
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, scene_server.control.generate as g, scene_server.control.groundtruth, clients.stream, "
+        "scene_server.render, scene_server.control.bop_writer, scene_server.control.bop_reader; "
+        "sys.exit(1 if 'torch' in sys.modules else 0)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:] or "torch was imported"
