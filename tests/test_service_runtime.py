@@ -175,3 +175,28 @@ def test_a_service_started_for_a_process_stops_when_that_process_dies():
         time.sleep(0.1)
     os.kill(pid, signal.SIGKILL)
     pytest.fail("the orphaned service kept running")
+
+
+def test_a_resent_train_frame_is_not_applied_twice(service_factory):
+    sp = service_factory("nn_server")
+    image = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    args = {
+        "frame_id": 7,
+        "uv": [[10.0, 12.0], [40.0, 33.5]],
+        "vis": [3, 3],
+        "model_config": {"name": "hourglass", "features": 16},
+        "input": {"height": 64, "width": 64, "mode": "full"},
+    }
+    with Client(sp.endpoint) as c:
+        first = c.request("train_frame", args, {"image": image}, id="tf-once", timeout_s=60)
+        assert first.ok and first.result["accepted"] and not first.result["duplicate"]
+        # a Lazy Pirate resend: same request id, answered from the reply memory, byte for byte
+        again = c.request("train_frame", args, {"image": image}, id="tf-once")
+        assert again.header == first.header
+        status = c.call("train_status")[0]
+        assert (status["frames_received"], status["frames_accepted"]) == (1, 1)
+        # the same frame under a new request id is recognised by its frame id
+        dup = c.call("train_frame", args, {"image": image})[0]
+        assert dup["duplicate"] is True
+        status = c.call("train_status")[0]
+        assert status["frames_accepted"] == 1 and status["frames_duplicate"] == 1
