@@ -120,3 +120,15 @@ def test_render_workers_never_import_torch():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:] or "torch was imported"
+
+
+def test_a_smaller_image_scales_the_default_camera(tmp_path):
+    from scene_server.control.generate import config_from_file
+
+    cfg = config_from_file(None, width=320, height=240)
+    assert (cfg.fx, cfg.fy) == pytest.approx((572.4114 / 2, 573.57043 / 2))
+    assert (cfg.cx, cfg.cy) == pytest.approx(((325.2611 + 0.5) / 2 - 0.5, (242.04899 + 0.5) / 2 - 0.5))
+    f = tmp_path / "cfg.json"
+    f.write_text(json.dumps({"fx": 100.0, "fy": 100.0, "cx": 50.0, "cy": 40.0}))
+    cfg = config_from_file(f, width=320, height=240)
+    assert (cfg.fx, cfg.cx, cfg.width) == (100.0, 50.0, 320)  # the file's own intrinsics are kept

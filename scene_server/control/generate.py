@@ -363,8 +363,17 @@ def generate(
 
 
 def config_from_file(path: str | Path | None, **overrides) -> RandomizationConfig:
-    """A RandomizationConfig from a JSON file (any subset of its fields), then overrides (None = keep)."""
+    """A RandomizationConfig from a JSON file (any subset of its fields), then overrides (None = keep).
+
+    When width/height are overridden and the file gives no intrinsics, the default camera is scaled to the new
+    size (fx, fy by the size ratio; cx, cy by the pixel-centre rule c' = (c + 0.5) s - 0.5), so a smaller image
+    sees the same view rather than a corner of it.
+    """
     d = json.loads(Path(path).read_text()) if path else {}
     cfg = RandomizationConfig.from_json(d)
     ov = {k: v for k, v in overrides.items() if v is not None}
+    if ("width" in ov or "height" in ov) and not ({"fx", "fy", "cx", "cy"} & set(d)):
+        sx = ov.get("width", cfg.width) / cfg.width
+        sy = ov.get("height", cfg.height) / cfg.height
+        ov.update(fx=cfg.fx * sx, fy=cfg.fy * sy, cx=(cfg.cx + 0.5) * sx - 0.5, cy=(cfg.cy + 0.5) * sy - 0.5)
     return dataclasses.replace(cfg, **ov) if ov else cfg
