@@ -29,20 +29,35 @@ import sys
 import time
 from pathlib import Path
 
+# The renderer already randomizes pose, position and scale, so the trainer's extra affine jitter is switched off:
+# in a few minutes of CPU training it only slows learning down (photometric augmentation stays on).
+NO_GEOMETRIC = {"rotate_deg": 0.0, "scale": [1.0, 1.0], "translate": 0.0}
 # Network presets: the default is sized for a 2-core CPU and a few minutes of training; tiny is for tests.
 NETS = {
     "default": {
-        "model_config": {"name": "hourglass", "features": 64, "dropout_p": 0.1},
-        "input": {"height": 240, "width": 320, "mode": "full"},
-        "heatmap": {"stride": 4, "sigma_px": 6.0},
-        "train": {"lr": 1e-3, "batch_size": 8, "warmup_steps": 20, "grad_clip": 10.0},
+        "model_config": {"name": "hourglass", "features": 48, "depth": 4, "dropout_p": 0.1},
+        "input": {"height": 192, "width": 256, "mode": "full"},
+        "heatmap": {"stride": 4, "sigma_px": 8.0},
+        "train": {
+            "lr": 2e-3,
+            "batch_size": 8,
+            "warmup_steps": 20,
+            "grad_clip": 10.0,
+            "geometric": NO_GEOMETRIC,
+        },
         "stream": {"ring_capacity": 384, "min_fill": 32, "fresh_max": 0.5, "intake_max": 8},
     },
     "tiny": {
         "model_config": {"name": "hourglass", "features": 32, "depth": 3, "dropout_p": 0.1},
         "input": {"height": 144, "width": 192, "mode": "full"},
-        "heatmap": {"stride": 4, "sigma_px": 6.0},
-        "train": {"lr": 2e-3, "batch_size": 8, "warmup_steps": 10, "grad_clip": 10.0},
+        "heatmap": {"stride": 4, "sigma_px": 8.0},
+        "train": {
+            "lr": 2e-3,
+            "batch_size": 8,
+            "warmup_steps": 10,
+            "grad_clip": 10.0,
+            "geometric": NO_GEOMETRIC,
+        },
         "stream": {"ring_capacity": 256, "min_fill": 16, "fresh_max": 0.5, "intake_max": 8},
     },
 }
@@ -56,10 +71,12 @@ def add_parser(subparsers) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--minutes", type=float, default=6.0, help="training budget in minutes (default 6)")
+    p.add_argument("--minutes", type=float, default=7.0, help="training budget in minutes (default 7)")
     p.add_argument("--out", default=None, help="output folder (default runs/demo-<UTC time>/)")
     p.add_argument("--net", choices=sorted(NETS), default="default", help="network preset (default: default)")
-    p.add_argument("-n", "--keypoints", type=int, default=10, help="keypoints to seed (default 10)")
+    p.add_argument(
+        "-n", "--n-keypoints", dest="keypoints", type=int, default=10, help="keypoints to seed (default 10)"
+    )
     p.add_argument("--heldout", type=int, default=50, help="held-out frames (default 50)")
     p.add_argument("--calib", type=int, default=30, help="calibration frames (default 30)")
     p.add_argument("--mc", type=int, default=20, help="MC-dropout passes t (default 20)")
@@ -69,6 +86,13 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--workers", type=int, default=1, help="scene worker processes streaming frames (default 1)"
     )
+    p.add_argument(
+        "--rotation",
+        choices=("upright", "so3"),
+        default="upright",
+        help="object orientations: upright (seen from 10-80 deg above its base, any azimuth; default) or so3",
+    )
+    p.add_argument("--pnp", default="ransac+epnp_iterative", help="PnP spec (default ransac+epnp_iterative)")
     p.add_argument("--mesh", default=None, help="another mesh instead of the bundled object")
     p.add_argument("--camera", default=None, help="another camera file instead of the bundled one")
     p.add_argument("--no-progress", action="store_true")
@@ -115,8 +139,9 @@ def machine_info() -> dict:
     }
 
 
-def demo_config(camera, heldout: bool = False):
-    """The randomization of the demo: the camera's intrinsics, the object 0.25-0.5 m away, procedural
+def demo_config(camera, rotation: str = "upright", heldout: bool = False):
+    """The randomization of the demo: the camera's intrinsics, the object 0.25-0.4 m away, upright (a table-top
+    view: camera 10-80 deg above the object's base plane, any azimuth) or uniform on SO(3), procedural
     backgrounds (no files needed), distractors; the held-out set has occluders in 60 % of its frames."""
     from scene_server.control.randomize import RandomizationConfig
 
@@ -128,7 +153,8 @@ def demo_config(camera, heldout: bool = False):
         fy=float(K[1, 1]),
         cx=float(K[0, 2]),
         cy=float(K[1, 2]),
-        distance_range_m=(0.25, 0.5),
+        distance_range_m=(0.25, 0.4),
+        rotation_mode=rotation,
     )
     if heldout:
         cfg = dataclasses.replace(cfg, occluder_probability=0.6)
@@ -332,7 +358,10 @@ def report_markdown(m: dict) -> str:
         "",
         f"A keypoint pose estimator trained from nothing but a CAD model ({m['mesh']}) and a camera, in "
         f"{m['budget']['minutes']:g} minutes of streamed training, evaluated on {r['n_frames']} held-out renders "
-        f"(another seed, occluders in {m['heldout']['occluder_probability']:.0%} of the frames).",
+        f"(another seed, occluders in {m['heldout']['occluder_probability']:.0%} of the frames). Scenario: "
+        f"{m['scenario']['rotation']} orientations, object {m['scenario']['distance_m'][0]:g}-"
+        f"{m['scenario']['distance_m'][1]:g} m from the camera, procedural backgrounds, distractors; PnP "
+        f"{m['scenario']['pnp']}.",
         "",
         f"Machine: {mc['cpu']}, {mc['cpu_count']} CPU(s), KEYLOC_THREADS={mc['threads']}, load average at start "
         f"{', '.join(f'{x:.1f}' for x in mc['load_avg_at_start'] or [])}. Total wall time {tm['total']:.0f} s.",
@@ -488,7 +517,7 @@ def run(args) -> int:
 
             # 3. Control: configure the network, then stream randomized frames into training
             t0 = time.monotonic()
-            train_cfg = demo_config(camera)
+            train_cfg = demo_config(camera, args.rotation)
             model_path = out / "model.pt"
             nn = Client(nn_ep, name="keyloc-demo")
             cfg = {
@@ -537,7 +566,7 @@ def run(args) -> int:
 
             # 4. Convert: held-out and calibration renders, calibration, evaluation
             t0 = time.monotonic()
-            held_cfg = demo_config(camera, heldout=True)
+            held_cfg = demo_config(camera, args.rotation, heldout=True)
             heldout_dir, calib_dir = out / "heldout", out / "calibration"
             for d, n, seed in (
                 (heldout_dir, args.heldout, args.seed + 1000),
@@ -561,7 +590,7 @@ def run(args) -> int:
             eval_dir = out / "evaluation"
             ev_args = [
                 "--model", str(model_path), "--dataset", str(heldout_dir), "--keypoints", str(kp_path),
-                "--out", str(eval_dir), "--split", "test", "--mc", str(args.mc), "--no-vsd",
+                "--out", str(eval_dir), "--split", "test", "--mc", str(args.mc), "--no-vsd", "--pnp", args.pnp,
                 "--scene", scene_ep, "--nn", nn_ep,
             ]  # fmt: skip
             if args.no_progress:
@@ -593,6 +622,11 @@ def run(args) -> int:
         "camera": camera.to_json(),
         "machine": machine,
         "budget": {"minutes": args.minutes, "mc": args.mc, "net": args.net},
+        "scenario": {
+            "rotation": args.rotation,
+            "distance_m": list(train_cfg.distance_range_m),
+            "pnp": args.pnp,
+        },
         "net": net,
         "keypoints": {
             "trained": str(kp_path),
