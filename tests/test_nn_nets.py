@@ -20,6 +20,17 @@ CASES = [
 ]
 
 
+_BUILT: dict = {}
+
+
+def _model(name, extra, k=5):
+    """Built once per case for both input sizes (building ResNet-50/VGG-19 dominates this file's time)."""
+    key = (name, tuple(sorted(extra.items())), k)
+    if key not in _BUILT:
+        _BUILT[key] = build_model({"name": name, "num_keypoints": k, **extra}).eval()
+    return _BUILT[key]
+
+
 def test_all_five_networks_are_registered():
     assert model_names() == ["dream", "filtering", "hourglass", "resnet_reg", "roked"]
 
@@ -28,7 +39,7 @@ def test_all_five_networks_are_registered():
 @pytest.mark.parametrize("hw", [(64, 64), (96, 128)])
 def test_output_shapes(name, extra, hw):
     k = 5
-    m = build_model({"name": name, "num_keypoints": k, **extra}).eval()
+    m = _model(name, extra, k)
     x = torch.rand(2, m.in_channels, *hw)
     assert m.in_channels == 3 + (k if m.uses_priors else 0)
     with torch.no_grad():
