@@ -407,7 +407,7 @@ def merge(out: Path, s: Setup) -> Path:
 def machine() -> dict:
     import torch
 
-    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    load = [round(x, 1) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(), "loadavg": load, "torch": torch.__version__,
             "cuda": torch.cuda.is_available(), "python": platform.python_version(),
@@ -471,6 +471,11 @@ def plots(out: Path, rep: dict) -> None:
     plt.close(fig)
 
 
+def _budgets(rep: dict) -> str:
+    b = sorted({p["budget_s"] for p in rep["pieces"].values()})
+    return ", ".join(f"{x:.0f} s" for x in b) or "–"
+
+
 def _label(name: str) -> str:
     if name.endswith("+FK"):
         return LABELS[name[:-3]] + " x FK prior (fused)"
@@ -497,6 +502,8 @@ def markdown(rep: dict) -> str:
         f"sigma_t = {s['sigma_t_m'] * 1000:.0f} mm (base-to-camera).",
         f"- Training: batch {s['batch']}, Adam lr {s['lr']}, from random initialisation (no ImageNet weights offline); "
         f"MC dropout t = {s['mc_t']} at test time.",
+        f"- Budget: {_budgets(rep)} of training per net (wall clock); CPU time per piece in the notes below. "
+        "Command: `python experiments/panda.py --budget B --out DIR` (or pieces with `--only`, then `--merge`).",
         "",
         "| method | train steps (s) | PCK AUC@20px | median px | PCK@5px | PCK@10px | ADD AUC | ADD median mm | PnP ok |",
         "|---|---|---|---|---|---|---|---|---|",
