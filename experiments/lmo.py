@@ -232,7 +232,7 @@ class Context:
 
         if self._localizer is not None:
             return self._localizer
-        path = self.work / "models" / f"obj{self.obj_id:06d}_localizer.pt"
+        path = self.work / "models" / f"obj{self.obj_id:06d}_localizer_ce.pt"
         if path.exists() and not self.opts.retrain:
             self._localizer = Trainer.from_checkpoint(path)
             self.loc_train = json.loads(path.with_suffix(".json").read_text())
@@ -884,9 +884,9 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(opts.out)
         opts.pieces = str(out / "pieces")
         opts.work = str(out / "work")
-        opts.renders, opts.heldout, opts.calib, opts.real_limit, opts.mc = 4, 2, 2, 2, 2
-        opts.budget_min, opts.loc_budget_s = 3 / 60, 3.0
-        opts.budget_s = 3.0
+        opts.renders, opts.heldout, opts.calib, opts.real_limit, opts.mc = 2, 2, 1, 2, 2
+        opts.budget_min, opts.loc_budget_s = 2 / 60, 2.0
+        opts.budget_s = 2.0
         opts.seeders = ("fps",)
         plist = [
             {"exp": "exp1", "obj": 9, "seeder": "fps", "net": "hourglass"},

@@ -90,7 +90,6 @@ def keypoint_sets(
     (read back when already there, so every piece of a run uses the same sets)."""
     from scene_server.generate.keypoints_file import save_keypoints
     from scene_server.generate.seed import seed_keypoints
-    from scene_server.mesh import load_mesh
 
     out_dir.mkdir(parents=True, exist_ok=True)
     loaded = None
@@ -98,7 +97,7 @@ def keypoint_sets(
     for method in seeders:
         p = out_dir / f"{method}.json"
         if not p.exists():
-            loaded = loaded or load_mesh(model_path(shared, obj_id), "mm")
+            loaded = loaded or loaded_mesh(shared, obj_id)
             ks = seed_keypoints(loaded, method, N_KEYPOINTS, seed=0, renderer=renderer)
             save_keypoints(ks, p)
         sets[method] = json.loads(p.read_text())
@@ -118,13 +117,26 @@ def union_points(sets: dict[str, dict], loc_points: np.ndarray) -> tuple[np.ndar
     return np.vstack(xyz), layout
 
 
+_LOADED: dict = {}
+
+
+def loaded_mesh(shared: Path, obj_id: int):
+    """scene_server.mesh.load_mesh of an LM-O model (mm -> m), loaded once per process (ASCII PLY parsing and
+    the exact diameter take seconds)."""
+    from scene_server.mesh import load_mesh
+
+    key = str(model_path(shared, obj_id))
+    if key not in _LOADED:
+        _LOADED[key] = load_mesh(key, "mm")
+    return _LOADED[key]
+
+
 def object_geometry(shared: Path, obj_id: int):
     """(LoadedMesh, sphere centre, radius, localiser points [9, 3]) in metres, model frame."""
     from nn_server.localize import localizer_points
     from scene_server.convert.crop import bounding_sphere, box_corners
-    from scene_server.mesh import load_mesh
 
-    loaded = load_mesh(model_path(shared, obj_id), "mm")
+    loaded = loaded_mesh(shared, obj_id)
     c, r = bounding_sphere(loaded.mesh.vertices)
     return loaded, c, r, localizer_points(c, box_corners(loaded.mesh.vertices))
 
@@ -283,13 +295,12 @@ def real_targets(
     renders of the 8 annotated objects (bop_reader.render_visibility; "visible" is 4, unknown, there because the
     unannotated benchvise may hide a point)."""
     from scene_server.control.bop_reader import Dataset, render_visibility
-    from scene_server.mesh import load_mesh
     from scene_server.render import Renderer
 
     root = lmo_root(shared)
     ds = Dataset(root, "test")
     targets = json.loads((root / "test_targets_bop19.json").read_text())
-    meshes = {i: load_mesh(model_path(shared, i), "mm").mesh for i in LMO_IDS}
+    meshes = {i: loaded_mesh(shared, i).mesh for i in LMO_IDS}
     own = renderer is None
     renderer = renderer or Renderer(640, 480)
     out = []

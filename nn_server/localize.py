@@ -30,10 +30,30 @@ from dataclasses import dataclass
 import numpy as np
 
 from .heatmaps import HeatmapSpec
+from .nets.common import register_model
+from .nets.hourglass import HourglassConfig, HourglassNet
 from .trainer import InputConfig, Sample, TrainConfig, Trainer
 
+
+@dataclass(frozen=True)
+class LocalizerConfig(HourglassConfig):
+    """The hourglass with the trainer's "ce_l1" loss (spatial softmax cross-entropy + soft-argmax L1): with the
+    "mse" loss a few hundred CPU steps leave the maps near zero for objects a few cells wide (measured: loss
+    0.00147 -> 0.00136 in 285 steps on LM-O duck renders), while the cross-entropy's gradient is on the peak
+    location from the first step."""
+
+    name: str = "localizer"
+    num_keypoints: int = 9
+    l1_weight: float = 0.05
+
+
+@register_model("localizer", LocalizerConfig)
+class LocalizerNet(HourglassNet):
+    loss_kind = "ce_l1"
+
+
 # Sized for a shared 2-core CPU: ~0.2 s per batch of 8 at 144x192 (each heatmap cell is 13 px of a 640 px image).
-LOCALIZER_MODEL = {"name": "hourglass", "num_keypoints": 9, "features": 32, "depth": 3, "dropout_p": 0.0}
+LOCALIZER_MODEL = {"name": "localizer", "num_keypoints": 9, "features": 32, "depth": 3, "dropout_p": 0.0}
 LOCALIZER_INPUT = {"height": 144, "width": 192, "mode": "full"}
 LOCALIZER_HEATMAP = {"stride": 4, "sigma_px": 4.0}
 CORNER_TO_SPHERE = 0.8  # mean projected corner distance / apparent sphere radius (see module doc)
