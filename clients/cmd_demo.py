@@ -49,10 +49,10 @@ NETS = {
     },
     "tiny": {
         "model_config": {"name": "hourglass", "features": 32, "depth": 3, "dropout_p": 0.1},
-        "input": {"height": 144, "width": 192, "mode": "full"},
+        "input": {"height": 96, "width": 128, "mode": "full"},
         "heatmap": {"stride": 4, "sigma_px": 8.0},
         "train": {
-            "lr": 2e-3,
+            "lr": 3e-3,
             "batch_size": 8,
             "warmup_steps": 10,
             "grad_clip": 10.0,
