@@ -9,6 +9,7 @@ Field reference: docs/ops/<op>.md.
 
 from __future__ import annotations
 
+import atexit
 import importlib.util
 import threading
 import time
@@ -383,7 +384,16 @@ def info_extra() -> dict:
     return {"model": _model_info(t), "uses_priors": bool(t.model.uses_priors)}
 
 
+def _shutdown() -> None:
+    # Let the training thread finish its step before the interpreter tears torch down under it (a daemon
+    # thread killed inside a torch op aborts the process with "terminate called without an active exception").
+    online = STATE.online
+    if online is not None:
+        online.stop(timeout=20.0)
+
+
 def register(svc) -> None:
+    atexit.register(_shutdown)
     svc.register("train_frame", handle_train_frame, idempotent=True, long=False)
     svc.register("train_status", handle_train_status, idempotent=True, long=False)
     svc.register("predict", handle_predict, idempotent=True, long=True)
