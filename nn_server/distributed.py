@@ -55,11 +55,10 @@ def wrap_ddp(trainer, info: DistInfo) -> None:
     from torch.nn.parallel import DistributedDataParallel as DDP
 
     dev = trainer.device
-    unused = "logvar" in str(type(trainer.model)) or getattr(trainer.model_cfg, "logvar_head", False)
+    # a log-variance head whose loss is switched off gets no gradient; DDP must be told
+    unused = bool(getattr(trainer.model_cfg, "logvar_head", False)) and trainer.train_cfg.hetero_weight <= 0
     trainer.train_module = DDP(
-        trainer.model,
-        device_ids=[dev.index] if dev.type == "cuda" else None,
-        find_unused_parameters=bool(unused and trainer.train_cfg.hetero_weight <= 0),
+        trainer.model, device_ids=[dev.index] if dev.type == "cuda" else None, find_unused_parameters=unused
     )
 
 
