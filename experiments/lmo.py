@@ -73,6 +73,9 @@ CROP_HEATMAP = {"stride": 4, "sigma_px": 4.0}
 NETS = {
     # Experiment 1's default hourglass (nn_server/nets/hourglass.py defaults, 64 features: the CPU size)
     "hourglass": {"name": "hourglass", "features": 64, "dropout_p": 0.1},
+    # the same hourglass with the cross-entropy + soft-argmax loss (nn_server/localize.py); selectable with
+    # --only net=hourglass_ce (not in the default matrix)
+    "hourglass_ce": {"name": "hourglass_ce", "features": 64, "dropout_p": 0.1},
     # Experiment 2 (logvar heads so that every covariance method applies); no ImageNet weights here
     "roked": {"name": "roked", "dropout_p": 0.1, "logvar_head": True},
     "pk_roked": {"name": "roked", "dropout_p": 0.1, "logvar_head": True, "prior_channels": True},
@@ -90,7 +93,7 @@ PHOTOMETRIC = {
     "channel_shuffle_p": 0.0,
     "blur_p": 0.4,
 }
-EXP1 = {"objs": (1, 5, 9), "seeders": D.SEEDERS, "nets": ("hourglass",)}
+EXP1 = {"objs": (1, 5, 9), "seeders": D.SEEDERS, "nets": ("hourglass",), "extra_nets": ("hourglass_ce",)}
 EXP2 = {
     "objs": (9,),
     "seeders": ("fps",),
@@ -143,7 +146,8 @@ def pieces(exp: str, only: dict[str, set[str]]) -> list[dict]:
     out = []
     for o in spec["objs"]:
         for s in spec["seeders"]:
-            for n in spec["nets"]:
+            nets = spec["nets"] + (spec.get("extra_nets", ()) if "net" in only else ())
+            for n in nets:
                 if "obj" in only and str(o) not in only["obj"]:
                     continue
                 if "seeder" in only and s not in only["seeder"]:

@@ -52,6 +52,21 @@ class LocalizerNet(HourglassNet):
     loss_kind = "ce_l1"
 
 
+@dataclass(frozen=True)
+class HourglassCEConfig(HourglassConfig):
+    """A keypoint hourglass trained with the same "ce_l1" loss (for the crops of experiments/lmo.py, beside the
+    thesis's mse hourglass). Its maps are logits: the covariance methods that read heatmaps as beliefs
+    (moments, moments_paper) do not apply to it."""
+
+    name: str = "hourglass_ce"
+    l1_weight: float = 0.05
+
+
+@register_model("hourglass_ce", HourglassCEConfig)
+class HourglassCENet(HourglassNet):
+    loss_kind = "ce_l1"
+
+
 # Sized for a shared 2-core CPU: ~0.2 s per batch of 8 at 144x192 (each heatmap cell is 13 px of a 640 px image).
 LOCALIZER_MODEL = {"name": "localizer", "num_keypoints": 9, "features": 32, "depth": 3, "dropout_p": 0.0}
 LOCALIZER_INPUT = {"height": 144, "width": 192, "mode": "full"}

@@ -101,6 +101,9 @@ def test_pieces_selection():
     assert sel == [{"exp": "exp1", "obj": 9, "seeder": "fps", "net": "hourglass"}]
     assert sorted(p["net"] for p in pieces("exp2", parse_only("net=pk"))) == ["pk_dream", "pk_roked"]
     assert sorted(p["net"] for p in pieces("exp2", parse_only("net=prior|constant"))) == ["constant", "prior"]
+    assert [p["net"] for p in pieces("exp1", parse_only("obj=9,seeder=fps,net=hourglass_ce"))] == [
+        "hourglass_ce"
+    ]
     assert parse_minutes("8m") == 8 and parse_minutes("90s") == 1.5 and parse_minutes("0.5h") == 30
 
 
