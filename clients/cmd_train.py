@@ -52,6 +52,12 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--val-every", type=int, default=200)
     p.add_argument("--ckpt-every", type=int, default=100)
+    p.add_argument(
+        "--calibrate-mc",
+        type=int,
+        default=20,
+        help="MC-dropout passes for the covariance calibration on the validation split at the end (0 = skip)",
+    )
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
 
@@ -150,6 +156,16 @@ def run(args: argparse.Namespace) -> int:
         if info.is_main and args.ckpt_every and step % args.ckpt_every == 0:
             trainer.save(out)
     if info.is_main:
+        if val_set and args.calibrate_mc > 0:
+            # covariance calibration on the held-out split (nn_server/uncertainty/calibration.py): one scale per
+            # method so that coverage at s = 1 is the ideal 2-D 0.393; predict applies it by default
+            from nn_server.uncertainty.calibration import calibrate_trainer
+
+            cal = calibrate_trainer(trainer, list(val_set), t=args.calibrate_mc)
+            print(
+                f"calibrated covariances on {len(val_set)} held-out frames: {cal.to_dict()['scales']}",
+                flush=True,
+            )
         trainer.save(out)
         png = log.plot(out.with_suffix(".png"))
         print(f"wrote {out} (step {trainer.step_count}), {log.path}, {png}")

@@ -78,6 +78,9 @@ def test_kill_9_then_resume_continues_with_the_uninterrupted_losses(dataset, tmp
     ref = _losses(ref_out.with_suffix(".csv"))
     assert sorted(ref) == list(range(1, STEPS + 1))
     assert (ref_out.with_suffix(".png")).stat().st_size > 0
+    # the finished run calibrated its covariances on the held-out frames (one positive scale per method)
+    scales = C.load_checkpoint(ref_out)["calibration"]["scales"]
+    assert set(scales) >= {"moments", "explicit"} and all(v > 0 for v in scales.values())
     ck = C.load_checkpoint(out)  # never a half-written file
     c = ck["step"]
     assert 5 <= c <= STEPS - 10
