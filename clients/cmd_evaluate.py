@@ -45,7 +45,12 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--pnp", nargs="+", default=["epnp_iterative"], help="PnP spec(s); several = one run each")
     p.add_argument("--ransac-px", type=float, default=8.0)
-    p.add_argument("--mc", type=int, default=1, help="MC-dropout passes t (default 1)")
+    p.add_argument(
+        "--mc",
+        type=int,
+        default=None,
+        help="MC-dropout passes t (1 = deterministic; default 20, 1 for resnet_reg)",
+    )
     p.add_argument(
         "--cov-method", nargs="+", default=[None], help="NN covariance method(s); several = one run each"
     )

@@ -43,7 +43,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--keypoints", required=True, help="keypoint-set file the model was trained on")
     p.add_argument("--out", required=True, help="result JSON (a folder in batch mode)")
     p.add_argument("--prior", default=None, help="prior file: {type: pose|uv|joints, ...} (CONTRACTS.md)")
-    p.add_argument("--mc", type=int, default=1, help="MC-dropout passes t (1 = deterministic; default 1)")
+    p.add_argument(
+        "--mc",
+        type=int,
+        default=None,
+        help="MC-dropout passes t (1 = deterministic; default 20, 1 for resnet_reg)",
+    )
     p.add_argument(
         "--pnp", default="epnp_iterative", help="[ransac+]METHOD[+lm|+weighted] (default epnp_iterative)"
     )

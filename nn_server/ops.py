@@ -242,6 +242,9 @@ def _uncertainty_available() -> bool:
     return importlib.util.find_spec("nn_server.uncertainty.predict") is not None
 
 
+MC_DEFAULT_T = 20
+
+
 def handle_predict(args: dict, buffers: dict) -> tuple[dict, dict]:
     t_start = time.perf_counter()
     online = STATE.require()
@@ -250,7 +253,6 @@ def handle_predict(args: dict, buffers: dict) -> tuple[dict, dict]:
     image = _image(buffers)
     prior_uv, prior_valid = _prior(buffers, k)
     box = _box(args)
-    t = V.get_int(args, "t", 1, lo=1, hi=256)
     sha = V.get_str(args, "keypoints_sha256", "")
     if sha and tr.keypoints_sha256 and sha != tr.keypoints_sha256:
         raise _bad("keypoints_sha256", f"the model was trained for keypoint set {tr.keypoints_sha256}")
@@ -259,6 +261,8 @@ def handle_predict(args: dict, buffers: dict) -> tuple[dict, dict]:
     bf16 = V.get_bool(args, "bf16", False)
     heat_model = tr.model.loss_kind != "coord_mse"
     use_part2 = heat_model and _uncertainty_available()
+    # MC dropout with 20 passes by default (PK-ROKED); the regression baseline has no heatmaps: one pass
+    t = V.get_int(args, "t", MC_DEFAULT_T if use_part2 else 1, lo=1, hi=256)
     if t > 1 and not use_part2:
         raise _bad("t", "MC dropout (t > 1) needs a heatmap model and nn_server.uncertainty")
     out_bufs: dict = {}

@@ -141,7 +141,7 @@ def load_prior(path: str | Path, keypoints: KeypointSet, K: np.ndarray) -> tuple
 @dataclass
 class PredictConfig:
     pnp: PnPSpec = field(default_factory=PnPSpec)
-    mc: int = 1  # MC-dropout passes t (1 = deterministic)
+    mc: int | None = None  # MC-dropout passes t (1 = deterministic; None = the NN service's default, 20)
     min_score: float = DEFAULT_MIN_SCORE
     cov_method: str | None = None  # NN covariance method; None = the NN service's default
     # How the image travels to the NN service. "raw" (default): 0.9 MB for 640x480 on loopback, measured ~65 ms
@@ -182,7 +182,7 @@ class Predictor:
     def nn_predict(
         self, image: np.ndarray, prior_uv: np.ndarray | None = None, prior_valid: np.ndarray | None = None
     ) -> dict:
-        args: dict = {"t": int(self.config.mc)}
+        args: dict = {} if self.config.mc is None else {"t": int(self.config.mc)}
         if self.config.cov_method:
             args["method"] = self.config.cov_method  # the NN service's name for the covariance method
         if self.keypoints.sha256:
@@ -287,7 +287,7 @@ class Predictor:
             "image_size": [camera.width, camera.height],
             "keypoints_sha256": self.keypoints.sha256,
             "model": self.model_path,
-            "mc": int(self.config.mc),
+            "mc": self.config.mc,
             "min_score": self.config.min_score,
         }
 
