@@ -320,8 +320,10 @@ def train_keypoint_net(ctx: Context, net: str, seeder: str, budget_s: float, log
     return tr, info
 
 
-def _input(ctx: Context, tr, f: D.Frame, xyz: np.ndarray):
-    """(Prepared, x) of a frame at inference: PK nets crop around the prior, others around the localiser's box."""
+def _input(ctx: Context, tr, f: D.Frame, xyz: np.ndarray, oracle: bool = False):
+    """(Prepared, x, localisation) of a frame at inference: PK nets crop around the prior, others around the
+    localiser's box. oracle=True crops a non-PK net around the GT pose's sphere box instead: a labelled
+    diagnostic (it separates the keypoint network's error from the localiser's), never a reported method."""
     from nn_server.trainer import Sample
     from scene_server.camera import project
 
@@ -337,6 +339,9 @@ def _input(ctx: Context, tr, f: D.Frame, xyz: np.ndarray):
             ctx.sphere_box(f.K, f.prior_R, f.prior_t),
         )
         loc = None
+    elif oracle:
+        loc = None
+        s = Sample(f.rgb(), np.zeros((k, 2)), np.zeros(k, int), None, None, ctx.sphere_box(f.K, f.R, f.t))
     else:
         loc = ctx.localize(f)
         s = Sample(f.rgb(), np.zeros((k, 2)), np.zeros(k, int), None, None, loc.box)
@@ -344,14 +349,16 @@ def _input(ctx: Context, tr, f: D.Frame, xyz: np.ndarray):
     return prep, tr.input_tensor([prep]), loc
 
 
-def predict_frame(ctx: Context, tr, f: D.Frame, xyz: np.ndarray, mc: int, seed: int, calibration) -> dict:
+def predict_frame(
+    ctx: Context, tr, f: D.Frame, xyz: np.ndarray, mc: int, seed: int, calibration, oracle: bool = False
+) -> dict:
     """Keypoints (image px), score and covariances {method: (uncal, cal)} of one frame; crop covariances are
     carried to the image by covariance.to_image_frame."""
     from nn_server.trainer import scale_offset
     from nn_server.uncertainty.covariance import to_image_frame
     from nn_server.uncertainty.predict import raw_covariances, run_passes
 
-    prep, x, loc = _input(ctx, tr, f, xyz)
+    prep, x, loc = _input(ctx, tr, f, xyz, oracle)
     arrays = run_passes(tr.model, x, tr.heatmap, mc, seed)
     scale, offset = scale_offset(prep.A)
     k = len(xyz)
@@ -538,12 +545,16 @@ def localizer_stats(ctx, frames, preds) -> dict | None:
 def evaluate_net(ctx, tr, seeder, calibration, mc, log) -> dict:
     idx, xyz = ctx.kp(seeder)
     out = {}
-    for split, frames in (("real", ctx.real), ("synthetic", ctx.held)):
+    splits = [("real", ctx.real, False), ("synthetic", ctx.held, False)]
+    if not tr.model.uses_priors and not ctx.opts.smoke:
+        # diagnostic: the same network on GT-box crops of the real photos (labelled; see _input)
+        splits.append(("real_oracle_crop", ctx.real, True))
+    for split, frames, oracle in splits:
         t0 = time.perf_counter()
         preds = []
         for i, f in enumerate(frames):
             t1 = time.perf_counter()
-            p = predict_frame(ctx, tr, f, xyz, mc, 1000 + i, calibration)
+            p = predict_frame(ctx, tr, f, xyz, mc, 1000 + i, calibration, oracle)
             p["time_s"] = time.perf_counter() - t1
             p["cov"] = p["covs"]["moments"][1]
             preds.append(p)
@@ -777,6 +788,14 @@ def _budget_line(r: dict) -> str:
         s += (
             f"; localiser on real: box IoU median {loc['box_iou_median']:.2f}, IoU≥0.5 {loc['box_iou_ge_0.5']:.2f},"
             f" centre inside {loc['centre_within_half_box']:.2f}"
+        )
+    orc = r.get("eval", {}).get("real_oracle_crop")
+    if orc:
+        m = orc["pnp"]["RANSAC"]
+        pc = m["pck_at_c"]["pck"] or [None] * 21
+        s += (
+            f"; diagnostic, same net on GT-box crops of the real photos: PCK {_f(m['pck'])},"
+            f" PCK@10px {_f(pc[10])}, ADD(-S) {_f(m['add_0.1d'])}"
         )
     if r.get("smoke"):
         s += " (SMOKE: numbers meaningless)"
