@@ -17,7 +17,6 @@ all: test
 # without its dependencies because its PyOpenGL==3.1.0 pin forbids OSMesa (see README, "Why these packages").
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -m pip install -q -r requirements.lock 2>&1 | grep -v "^WARNING: Location" ; test $${PIPESTATUS[0]} -eq 0
 	$(PY) -m pip install -q --no-deps pyrender==0.1.45 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e . 2>&1 | grep -v "^WARNING: Location" || true
