@@ -122,6 +122,20 @@ def no_cull():
         _NO_CULL.active = prev
 
 
+def preload_torch_compiler() -> None:
+    """In a process that already uses torch, import its compiler stack before the first GL context.
+
+    torch's dynamo/triton bundle their own LLVM; imported after Mesa's llvmpipe has loaded (the first optimizer
+    step does it lazily), the process segfaults (measured here, rc 139). Imported first, both work. A process
+    without torch (the scene service) is left alone: importing torch there would only cost time and memory.
+    """
+    import sys
+
+    if "torch" in sys.modules:
+        import torch._dynamo  # noqa: F401
+        import torchvision  # noqa: F401
+
+
 def import_pyrender():
     """Select the platform, apply the numpy shim, and return the pyrender module."""
     global _pyrender

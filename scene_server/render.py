@@ -190,6 +190,7 @@ class Renderer:
 
     @staticmethod
     def _new_gl(width: int, height: int):
+        gl.preload_torch_compiler()
         r = pyrender.OffscreenRenderer(width, height)
         gl.patch_renderer(r._renderer)
         # pyrender leaves a new context current on the creating thread; release it so that any thread (the
