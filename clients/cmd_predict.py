@@ -150,6 +150,31 @@ def _bop_cameras(scene: Path):
     return out
 
 
+def _is_robot_keypoint_set(path) -> bool:
+    """A keypoint set whose points are attached to robot links ("frame": "link")."""
+    try:
+        return json.loads(Path(path).read_text()).get("frame") == "link"
+    except (OSError, ValueError, AttributeError):
+        return False  # the regular reader reports what is wrong with the file
+
+
+def _add_robot_fields(result: dict, robot) -> None:
+    from scene_server.convert.robot import fused_keypoints
+
+    result["pose"]["frame"] = "T_cam_base"
+    result["joints"] = {"names": list(robot.robot.joint_names), "positions": [float(v) for v in robot.q]}
+    if robot.prior_uv is not None:
+        det = result["keypoints"]
+        result["fused"] = fused_keypoints(
+            robot.names,
+            robot.prior_uv,
+            robot.prior_cov,
+            robot.prior_valid,
+            [k["uv"] for k in det],
+            [k["cov"] for k in det],
+        )
+
+
 def run(args) -> int:
     from protocol.client import RemoteError, ServiceTimeout
     from scene_server.camera import CameraFileError, load_camera
@@ -162,9 +187,11 @@ def run(args) -> int:
         print(f"keyloc predict: {image_path}: no such file or folder", file=sys.stderr)
         return 1
     bop_scene = image_path.is_dir() and (image_path / "scene_camera.json").exists()
+    robot = None
     try:
         spec = PnPSpec.parse(args.pnp, args.ransac_px)
-        keypoints = load_keypoint_set(args.keypoints)
+        if not _is_robot_keypoint_set(args.keypoints):
+            keypoints = load_keypoint_set(args.keypoints)
         if bop_scene:
             cameras = _bop_cameras(image_path)
             camera = next(iter(cameras.values()), None)
@@ -184,7 +211,27 @@ def run(args) -> int:
         return 1
     out = Path(args.out)
     prior_uv = prior_valid = None
-    if args.prior:
+    if _is_robot_keypoint_set(args.keypoints):
+        # A robot: the joint angles (--prior joints.json) put the link keypoints in the base frame, so PnP gives
+        # T_cam_base (DREAM); with T_cam_base known too, FK also gives the prior heatmaps (PK-ROKED).
+        from scene_server.convert.pipeline import KeypointSet
+        from scene_server.convert.robot import robot_inputs
+
+        if not args.prior:
+            print(
+                "keyloc predict: a robot keypoint set needs --prior joints.json: the joint angles give the "
+                "keypoints' base-frame positions for PnP",
+                file=sys.stderr,
+            )
+            return 1
+        try:
+            robot = robot_inputs(args.prior, args.keypoints, camera.K, args.camera)
+        except (ValueError, KeyError, OSError) as e:
+            print(f"keyloc predict: prior: {e}", file=sys.stderr)
+            return 1
+        keypoints = KeypointSet(robot.names, robot.xyz_base, robot.sha256, None, 1.0, Path(args.keypoints))
+        prior_uv, prior_valid = robot.prior_uv, robot.prior_valid
+    elif args.prior:
         try:
             prior_uv, prior_valid = load_prior(args.prior, keypoints, camera.K)
         except (ValueError, KeyError, json.JSONDecodeError) as e:
@@ -197,7 +244,7 @@ def run(args) -> int:
         cov_method=args.cov_method,
         encoding=args.image_encoding,
     )
-    mesh = load_mesh_for_overlay(keypoints) if args.overlay else None
+    mesh = load_mesh_for_overlay(keypoints) if args.overlay and robot is None else None
     status = 0
     written: list[str] = []
     try:
@@ -211,6 +258,8 @@ def run(args) -> int:
                 image, decode_ms = read_image(img_path)
                 result = predictor.predict(image, camera, prior_uv, prior_valid, decode_ms=decode_ms)
                 result["image"] = str(img_path)
+                if robot is not None:
+                    _add_robot_fields(result, robot)
                 res_path = out / f"{img_path.stem}.json" if batch else out
                 res_path.parent.mkdir(parents=True, exist_ok=True)
                 res_path.write_text(json.dumps(result, indent=1))
