@@ -717,19 +717,23 @@ def merge(pieces_dir: Path, out_dir: Path) -> list[Path]:
     machines = {json.dumps(r["machine"]["cpu"]) + f" x{r['machine']['cpu_count']}" for r in rs}
     md.append(f"Machine(s): {', '.join(sorted(machines))}. Pieces: {len(rs)}.")
     md.append("")
+    md.append("What the numbers mean, where keyloc falls short and why: docs/readme/sim2real.md.")
+    md.append("")
     exp1 = [r for r in rs if r["exp"] == "exp1"]
     exp2 = [r for r in rs if r["exp"] == "exp2"]
     if exp1:
         md += ["## Experiment 1: thesis Table 5.10 on LM-O (default hourglass)", ""]
-        hdr = ["object", "seeder", "PnP"] + [f"{c} real" for c in COLS] + [f"{c} syn" for c in COLS]
+        hdr = ["object", "seeder", "net", "PnP"] + [f"{c} real" for c in COLS] + [f"{c} syn" for c in COLS]
         md += ["| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
-        for r in sorted(exp1, key=lambda r: (r["obj"], r["seeder"])):
+        for r in sorted(exp1, key=lambda r: (r["obj"], r["seeder"], r["net"])):
             for pnp in PNP_SPECS:
                 real = r["eval"]["real"]["pnp"].get(pnp)
                 syn = r["eval"]["synthetic"]["pnp"].get(pnp)
                 md.append(
                     "| "
-                    + " | ".join([r["obj_name"], r["seeder"], pnp] + table_row(real) + table_row(syn))
+                    + " | ".join(
+                        [r["obj_name"], r["seeder"], r["net"], pnp] + table_row(real) + table_row(syn)
+                    )
                     + " |"
                 )
         md += ["", "Budgets and localiser:", ""]
@@ -853,7 +857,7 @@ def write_figures(out_dir: Path, exp1: list[dict], exp2: list[dict]) -> list[Pat
         fig, ax = plt.subplots(figsize=(7, 4))
         labels, real, syn = [], [], []
         for r in sorted(exp1, key=lambda r: (r["obj"], r["seeder"])):
-            labels.append(f"{r['obj_name']}/{r['seeder']}")
+            labels.append(f"{r['obj_name']}/{r['seeder']}/{r['net']}")
             real.append(r["eval"]["real"]["pnp"]["RANSAC"]["pck"] or 0)
             syn.append(r["eval"]["synthetic"]["pnp"]["RANSAC"]["pck"] or 0)
         x = np.arange(len(labels))
