@@ -379,18 +379,15 @@ def predict_frame(
 
 def calibrate(ctx: Context, tr, xyz: np.ndarray, idx: np.ndarray, mc: int):
     """Covariance scales fitted on the calibration renders (visible keypoints; nn_server's calibration)."""
-    from nn_server.trainer import Sample
     from nn_server.uncertainty.calibration import fit_calibration
 
     frames = []
     for f in ctx.calib:
         prep, x, _ = _input(ctx, tr, f, xyz)
         # GT only scores the calibration split; the crop came from the localiser / prior above
-        gt = tr.prepare(Sample(f.rgb(), f.uv[idx], f.vis[idx], prep.prior_uv, prep.prior_valid, None), False)
         uv_in = prep.A[:, :2] @ f.uv[idx].T + prep.A[:, 2:3]
         vis = (f.vis[idx] == 3) & (uv_in.T[:, 0] >= 0) & (uv_in.T[:, 0] < x.shape[-1]) & (uv_in.T[:, 1] >= 0)
         vis &= uv_in.T[:, 1] < x.shape[-2]
-        del gt
         frames.append((x, uv_in.T, vis))
     if not any(v.any() for _, _, v in frames):
         return None
