@@ -173,11 +173,32 @@ def main() -> int:
         f"trainer/bare steps/s ratio: {steps['ratio_steps_per_s']:.3f} (goal >= 0.95); "
         f"{steps['trainer_gflops']:.1f} GFLOP/s achieved"
     )
+    from _common import emit
+
+    emit(
+        f"train steps/s (hourglass {args.features} ch, {args.size}px, batch {args.batch})",
+        1.0 / steps["trainer_step_s"],
+        1.0 / steps["bare_step_s"],
+        "steps/s",
+        ">= 0.95",
+        ratio=steps["ratio_steps_per_s"],
+        notes=f"{steps['trainer_gflops']:.1f} GFLOP/s achieved",
+        baseline_name="bare PyTorch loop, same model",
+    )
     if args.skip_accuracy:
         return 0
     acc = bench_bf16(args)
     print(json.dumps({"bf16": acc}))
     print(f"bf16 vs fp32: {100 * acc['within_0.5px']:.1f}% of {acc['keypoints']} keypoints within 0.5 px")
+    emit(
+        "bf16 inference of an fp32 model: keypoints within 0.5 px of fp32",
+        acc["within_0.5px"],
+        1.0,
+        "fraction",
+        ">= 0.95",
+        notes=f"{acc['keypoints']} keypoints",
+        baseline_name="fp32 (all)",
+    )
     return 0
 
 

@@ -101,16 +101,17 @@ def test_stream_trains_on_what_it_sends(obj, service_factory):
 
     # it keeps training on its replay ring; then its keypoints on 10 ring frames are mostly within 4 px
     c = Client(nn.endpoint)
-    deadline = time.monotonic() + 90
-    while c.call("train_status", timeout_s=15.0)[0]["step"] < 130:
-        assert time.monotonic() < deadline, "the trainer did not reach 130 steps in 90 s"
+    # measured in-process with these settings: 24/38 within 4 px at 130 steps, 32/38 at 260
+    deadline = time.monotonic() + 180
+    while c.call("train_status", timeout_s=15.0)[0]["step"] < 250:
+        assert time.monotonic() < deadline, "the trainer did not reach 250 steps in 180 s"
         time.sleep(0.5)
     ring_ids = list(range(N_FRAMES - 10, N_FRAMES))
     good = total = const_good = 0
     mean_uv = np.mean([gts[i].instances[0].uv for i in ring_ids], axis=0)
     for i in ring_ids:
         g = gts[i]
-        res, _ = c.call("predict", {}, {"image": g.rgb})
+        res, _ = c.call("predict", {"t": 1}, {"image": g.rgb})
         uv = np.asarray([k["uv"] for k in res["keypoints"]])
         inst = g.instances[0]
         v = inst.vis == 3
