@@ -43,7 +43,8 @@ ARTEFACTS = (
 def demo_run(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     out = tmp_path_factory.mktemp("demo")
     env = dict(os.environ, KEYLOC_THREADS="1", LP_NUM_THREADS="1", PYOPENGL_PLATFORM="egl")
-    cmd = [sys.executable, "-m", "clients.cli", "demo", "--net", "tiny", "--minutes", "1"]
+    # 1.5 min: the 1-minute runs scored 4-7 of 300 keypoints at PCK@10 (constant: 0), a thin margin
+    cmd = [sys.executable, "-m", "clients.cli", "demo", "--net", "tiny", "--minutes", "1.5"]
     cmd += ["--heldout", "30", "--calib", "12", "--mc", "8", "--out", str(out), "--no-progress"]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=420)
     assert proc.returncode == 0, f"demo failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
