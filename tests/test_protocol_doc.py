@@ -35,3 +35,17 @@ def test_every_served_op_has_a_section(build):
     svc = importlib.import_module(build).build_service()
     for name in svc.ops:
         assert re.search(rf"^### `{name}`", DOC, re.M), f"PROTOCOL.md has no section for {name}"
+
+
+def test_op_section_headings_agree_with_the_op_table():
+    heads = re.findall(r"^### `(\w+)` \((\w+); (idempotent|not idempotent); (long|short) op, default deadline ([\d.]+) s\)$",
+                       DOC, re.M)  # fmt: skip
+    assert {h[0] for h in heads} == set(OPS) - {"ping", "info", "echo"}
+    for name, service, idem, long, timeout in heads:
+        info = OPS[name]
+        assert (service, idem == "idempotent", long == "long", float(timeout)) == (
+            info.service,
+            info.idempotent,
+            info.long,
+            info.timeout_s,
+        ), name
