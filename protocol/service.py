@@ -41,6 +41,9 @@ log = logging.getLogger("keyloc.service")
 
 Handler = Callable[[dict, dict[str, np.ndarray]], tuple[dict, dict[str, Any]]]
 REPLY_MEMORY = 256
+# The memory also has a byte budget: 256 replies that carry images would pin hundreds of MiB. A reply bigger than
+# a quarter of it is not remembered (a resend of it runs the op again, which idempotent ops allow).
+REPLY_MEMORY_BYTES = 64 * 1024 * 1024
 
 
 @dataclass
@@ -62,7 +65,8 @@ class Service:
         self.ops: dict[str, _Op] = {}
         self.info_extra = info_extra
         self._stop = threading.Event()
-        self._replies: OrderedDict[str, list] = OrderedDict()
+        self._replies: OrderedDict[str, tuple[list, int]] = OrderedDict()
+        self._replies_bytes = 0
         self._inflight: dict[str, list[list[bytes]]] = {}  # id -> routing envelopes waiting for it
         self._long_running: str | None = None
         self._long_started = 0.0
@@ -195,10 +199,17 @@ class Service:
             self._work_cv.notify_all()
 
     def _remember(self, id_: str, reply: list) -> None:
-        self._replies[id_] = reply
-        self._replies.move_to_end(id_)
-        while len(self._replies) > REPLY_MEMORY:
-            self._replies.popitem(last=False)
+        size = E.frames_nbytes(reply)
+        if size > REPLY_MEMORY_BYTES // 4:
+            return
+        old = self._replies.pop(id_, None)
+        if old is not None:
+            self._replies_bytes -= old[1]
+        self._replies[id_] = (reply, size)
+        self._replies_bytes += size
+        while len(self._replies) > REPLY_MEMORY or self._replies_bytes > REPLY_MEMORY_BYTES:
+            _, (_, dropped) = self._replies.popitem(last=False)
+            self._replies_bytes -= dropped
 
     def _send(self, envelope: list, reply: list) -> None:
         try:
@@ -318,7 +329,7 @@ class Service:
         remembered = self._replies.get(msg.id)
         if remembered is not None:
             self.stats["resent"] += 1
-            return msg, remembered
+            return msg, remembered[0]
         return msg, None
 
     @staticmethod

@@ -200,3 +200,23 @@ def test_a_resent_train_frame_is_not_applied_twice(service_factory):
         assert dup["duplicate"] is True
         status = c.call("train_status")[0]
         assert status["frames_accepted"] == 1 and status["frames_duplicate"] == 1
+
+
+def test_the_reply_memory_keeps_small_replies_and_a_byte_budget():
+    from protocol import envelope as E
+    from protocol.service import REPLY_MEMORY, REPLY_MEMORY_BYTES, Service
+
+    svc = Service("scene_server", "test")
+    for i in range(REPLY_MEMORY + 10):
+        svc._remember(f"id-{i}", E.encode_reply("ping", f"id-{i}", {"pong": True}))
+    assert len(svc._replies) == REPLY_MEMORY and "id-0" not in svc._replies and "id-265" in svc._replies
+    big = np.zeros(REPLY_MEMORY_BYTES // 8, np.uint8)  # 8 MiB: within a quarter of the budget
+    for i in range(12):
+        svc._remember(f"big-{i}", E.encode_reply("echo", f"big-{i}", {}, {"a": big}))
+    assert (
+        svc._replies_bytes <= REPLY_MEMORY_BYTES and "big-11" in svc._replies and "big-0" not in svc._replies
+    )
+    svc._remember(
+        "huge", E.encode_reply("echo", "huge", {}, {"a": np.zeros(REPLY_MEMORY_BYTES // 2, np.uint8)})
+    )
+    assert "huge" not in svc._replies
