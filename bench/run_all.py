@@ -39,7 +39,7 @@ def run(script: Path, quick: bool, timeout_s: float) -> tuple[list[dict], str]:
 
 def table(rows: list[tuple[str, dict]]) -> str:
     lines = [
-        "| script | benchmark | keyloc | baseline | ratio | goal | notes |",
+        "| script | benchmark | keyloc | baseline (same run) | ratio | goal | notes |",
         "|---|---|---|---|---|---|---|",
     ]
     for script, r in rows:
@@ -69,14 +69,12 @@ def main() -> None:
     print(text)
     if not a.quick:
         out = BENCH / "RESULTS.md"
-        head = (
-            "# Benchmark results\n\n"
-            "Written by `make bench` (bench/run_all.py). Each figure is measured against a baseline in the same run;\n"
-            "the ratio is what to read (the machines are shared and noisy).\n\n"
-            f"Machine: {machine()}; date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n\n"
-        )
-        out.write_text(head + text + "\n")
-        print(f"wrote {out}")
+        doc = out.read_text()
+        begin, end = "<!-- bench:table -->\n", "\n<!-- /bench:table -->"
+        i, j = doc.index(begin) + len(begin), doc.index(end)
+        stamp = f"Machine: {machine()}; written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n\n"
+        out.write_text(doc[:i] + stamp + text + doc[j:])
+        print(f"wrote {out} (the table between its markers; the notes below it are kept)")
 
 
 if __name__ == "__main__":
