@@ -29,7 +29,7 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--config",
         default=None,
-        help="JSON file with RandomizationConfig fields (see docs/readme/control.md)",
+        help="JSON file with RandomizationConfig fields (see docs/guide/control.md)",
     )
     p.add_argument(
         "--backgrounds", default=None, help="folder of background photos (mixed with procedural backgrounds)"

@@ -38,7 +38,7 @@ def add_parser(subparsers) -> None:
         "--nn-config",
         default=None,
         help="JSON file with the NN service's model_config, input, heatmap, train and stream settings "
-        "(used when the stream creates the model; see docs/ops/train_frame.md)",
+        "(used when the stream creates the model; see PROTOCOL.md (train_frame))",
     )
     p.add_argument("--save-every", type=float, default=300.0, help="seconds between checkpoints")
     p.add_argument("--no-progress", action="store_true")

@@ -91,7 +91,7 @@ def train_frame_request(
     encoding: str = "raw",
     extra_args: dict | None = None,
 ) -> tuple[dict, dict]:
-    """(args, buffers) of one train_frame request (docs/ops/train_frame.md): frame_id, K, uv, vis in args;
+    """(args, buffers) of one train_frame request (PROTOCOL.md (train_frame)): frame_id, K, uv, vis in args;
     the image as buffer "image" (a raw uint8 array, or PNG); prior_uv (float64 [K, 2]) and prior_valid
     (bool [K]) as buffers. `extra_args` (model_config, input, train, stream, keypoints_sha256, keypoint_names,
     echo_target) are added as they are."""

@@ -4,7 +4,7 @@ Configuration has no op of its own (the op list is fixed): a model is created ei
 `args.config` (a fresh model), by `load` with `args.path` (a checkpoint), or implicitly by the first
 `train_frame`, which may carry `model_config`, `input`, `heatmap`, `train`, `stream`, `keypoints_sha256` and
 `keypoint_names` (defaults: the default hourglass for len(uv) keypoints at 256x256 full-image input).
-Field reference: docs/ops/<op>.md.
+Field reference: PROTOCOL.md.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Every method is called from the HTTP handler threads under one lock (the protoco
 one user edits one list). Methods return plain-JSON dicts for the page; problems are raised as `UserError`, whose
 message the page shows as it is (a readable sentence, never a stack trace).
 
-Scene server ops used (scene_server/generate/ops.py, docs/ops/*.md): load_mesh once at start (again if the scene
+Scene server ops used (scene_server/generate/ops.py, PROTOCOL.md): load_mesh once at start (again if the scene
 server restarted and forgot the mesh), render on each view change, raycast on click, project to re-draw placed
 keypoints with their visibility in each new view, seed for the seeders.
 """

@@ -136,7 +136,7 @@ def moments_paper(
     The uniform weight over the level set {B >= 0.6 max} yields c = r**2/4 = 0.2554 of a Gaussian's Sigma, so keyloc
     divides by c (the paper reports the uncorrected value). Then s**2 * (.) + (s**2/12) I as for ``moments``.
     Accuracy is poor: the level set at 0.6 holds few cells, so cell counting dominates (see
-    docs/readme/uncertainty.md for the measured errors).
+    docs/guide/uncertainty.md for the measured errors).
     """
     b = _check_belief(belief)
     if b.max() <= 0.0:

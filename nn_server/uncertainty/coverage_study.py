@@ -6,7 +6,7 @@ The network (a conv trunk to stride 2, an MCDropout, a heatmap head and a log-va
 images of one Gaussian blob whose noise level varies per image (so the location error is heteroscedastic), with
 the heatmap MSE plus 0.1 x the heteroscedastic NLL. Calibration is fitted on one held-out split and the
 Mahalanobis coverage at s = 0.5 .. 3 is reported on a second one, uncalibrated and calibrated, beside the ideal
-1 - exp(-s**2/2). Prints markdown tables. Numbers in docs/readme/uncertainty.md come from this script.
+1 - exp(-s**2/2). Prints markdown tables. Numbers in docs/guide/uncertainty.md come from this script.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ generators, so both give the same masks and the same outputs up to float roundin
 
 Scheduling: ``chunk`` passes share one suffix call (the state repeated along the batch). chunk = 1 (one call per
 pass) is the default because bench/mc_dropout.py measured it faster than one batch of 20 on this CPU (see
-docs/bench/mc_dropout.md). Masks depend on the chunking, so compare variants at the same chunk.
+bench/RESULTS.md). Masks depend on the chunking, so compare variants at the same chunk.
 """
 
 from __future__ import annotations

@@ -155,7 +155,7 @@ def predict_keypoints(
     calibration: the checkpoint's ``calibration`` dict (or a Calibration); its scale for ``method`` multiplies the
         covariances when apply_calibration (the default). Without one the covariances are reported uncalibrated.
 
-    chunk: MC passes per suffix call (1 is fastest for full-size models on this CPU; see docs/bench/mc_dropout.md).
+    chunk: MC passes per suffix call (1 is fastest for full-size models on this CPU; see bench/RESULTS.md).
         The dropout masks depend on (generator_seed, chunk), so both are recorded for reproducibility.
 
     Returns {"keypoints": [{"name", "uv", "cov", "score", "visible_pred"}], "covariance": {"method", "calibrated",

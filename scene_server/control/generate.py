@@ -30,7 +30,7 @@ from .randomize import RandomizationConfig, for_mesh, sample_frame
 KEYLOC_DATASET_FORMAT = "keyloc.dataset"
 THREAD_ENV = {
     # One thread per library per process: on a shared machine, spinning worker threads of llvmpipe, OpenMP
-    # and BLAS slow every co-located process down (see docs/readme/control.md).
+    # and BLAS slow every co-located process down (see docs/guide/control.md).
     "LP_NUM_THREADS": "1",
     "OMP_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",

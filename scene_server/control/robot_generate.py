@@ -22,7 +22,7 @@ the link-id rule of control/robot_frames.py (3 visible: its own or an adjacent l
 
 `generate_robot_dataset` writes frames with the BOP writer (control/bop_writer.py): scene_gt holds T_cam_base
 as cam_R_m2c/cam_t_m2c (mm), scene_kp the keypoints, and the extension file scene_joints.json the joint angles,
-the perturbed T_cam_base and the FK prior (docs/readme/robots.md). scene_prior.json stays empty: readers of rigid
+the perturbed T_cam_base and the FK prior (docs/guide/robots.md). scene_prior.json stays empty: readers of rigid
 datasets project the keypoint xyz with it, which for link-frame keypoints would be wrong.
 """
 
@@ -461,7 +461,7 @@ def to_frame_gt(gt: RobotFrameGT, obj_id: int = ROBOT_OBJ_ID):
 
 
 def joints_record(gt: RobotFrameGT) -> dict:
-    """The scene_joints.json entry of a frame (docs/readme/robots.md)."""
+    """The scene_joints.json entry of a frame (docs/guide/robots.md)."""
     p = gt.params
     return json_ready(
         {
@@ -612,7 +612,7 @@ def generate_robot_dataset(
         },
         "extensions": {
             JOINTS_FILE: "per image: names, positions (rad; m for prismatic), measured, T_cam_base {R, t (m)}, "
-            "T_cam_base_prior, prior_uv, prior_cov (px^2), prior_valid; see docs/readme/robots.md",
+            "T_cam_base_prior, prior_uv, prior_cov (px^2), prior_valid; see docs/guide/robots.md",
         },
         "conventions": {
             "camera": "OpenCV: x right, y down, z forward; pixel (u, v) = (column, row), integers at pixel centres",

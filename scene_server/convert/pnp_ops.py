@@ -4,7 +4,7 @@ Request args: method (str, default "epnp_iterative"), ransac (bool, false), rans
 refine (null | "lm" | "weighted", null), K (3x3), dist (null or 4/5/8/12/14 OpenCV coefficients).
 Buffers: xyz float64 [N,3] (model points, m), uv float64 [N,2] (px), optional cov float64 [N,2,2] (px²).
 Result: the PnPResult as JSON (R, t, frame, method, inliers, reproj_err_px, cov6, success, requested, notes)
-plus residuals_px [N]. See docs/ops/solve_pnp.md.
+plus residuals_px [N]. See PROTOCOL.md (solve_pnp).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 N estimates (R_est, t_est) are scored against N GT poses (R_gt, t_gt) of one object, given as a loaded mesh
 (`mesh_id`) or as model points (+ faces). Everything on the wire is in metres and radians; see
-docs/ops/score.md for the fields, units and errors.
+PROTOCOL.md (score) for the fields, units and errors.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The Generate flow's ops on the scene service: load_mesh, render, raycast, project, seed.
 
-Thin adapters from the wire to scene_server.mesh / render / generate.*; fields are specified in docs/ops/<op>.md.
+Thin adapters from the wire to scene_server.mesh / render / generate.*; fields are specified in PROTOCOL.md.
 Loaded meshes live in state.meshes[mesh_id] (a mesh.LoadedMesh), mesh_id = "<first 16 hex of the file's
 sha256>-<units>", so loading the same file with the same units twice gives the same id. One Renderer, kept in
 state.extras["generate.renderer"], serves every op (it serialises GL work with its own lock).
