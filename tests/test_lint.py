@@ -18,5 +18,7 @@ def test_ruff_check_passes():
 
 
 def test_ruff_format_leaves_every_file_as_it_is():
-    out = subprocess.run([RUFF, "format", "--check", "."], cwd=REPO, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [RUFF, "format", "--check", "."], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0, out.stdout[-3000:]
