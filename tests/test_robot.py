@@ -216,3 +216,20 @@ def test_stretched_arm_gives_a_large_pose_covariance_not_false_confidence(panda,
     rot_sd = {k: np.sqrt(np.linalg.eigvalsh(v[:3, :3]).max()) for k, v in out.items()}
     assert rot_sd["stretched"] > 3 * rot_sd["bent"]
     assert np.degrees(rot_sd["stretched"]) > 1.0
+
+
+def test_rigid_seeders_run_per_link_and_give_link_frame_surface_points(panda):
+    from scene_server.generate.robot_keypoints import seed_link_keypoints
+
+    links = ["panda_link2", "panda_link4", "panda_hand"]
+    kps = seed_link_keypoints(panda, "fps", 3, links=links, seed=1, views=12)
+    again = seed_link_keypoints(panda, "fps", 3, links=links, seed=1, views=12)
+    assert [k.link for k in kps] == [link for link in links for _ in range(3)]
+    assert all(np.array_equal(a.xyz, b.xyz) for a, b in zip(kps, again))  # reproducible with a seed
+    meshes = panda.link_meshes("collision")
+    for k in kps:
+        m, T = meshes[k.link][0]
+        mm = m.copy()
+        mm.apply_transform(T)
+        _, dist, _ = mm.nearest.on_surface([k.xyz])
+        assert dist[0] < 1e-6 * mm.scale  # on the link's own surface, in the link frame

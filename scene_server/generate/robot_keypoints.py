@@ -72,6 +72,53 @@ def joint_origin_keypoints(
     return kps
 
 
+def seed_link_keypoints(
+    robot: Robot,
+    method: str,
+    n_per_link: int,
+    links: list[str] | None = None,
+    seed: int = 0,
+    views: int = 24,
+    kind: str = "collision",
+) -> list[LinkKeypoint]:
+    """Surface keypoints seeded per link: the rigid seeders (scene_server/generate/seed.py) run on each link's
+    mesh (its geometries assembled in the link frame), so xyz comes out in that link's frame.
+
+    Names are "<link>/<method><j>". `links` defaults to every link with geometry.
+    """
+    import trimesh
+
+    from scene_server.generate.seed import seed_keypoints
+    from scene_server.mesh import LoadedMesh, exact_diameter
+
+    meshes = robot.link_meshes(kind)
+    out: list[LinkKeypoint] = []
+    for i, link in enumerate(links or list(meshes)):
+        if link not in meshes:
+            raise ValueError(f"link {link!r} has no {kind} geometry")
+        parts = []
+        for m, T in meshes[link]:
+            m = m.copy()
+            m.apply_transform(T)
+            parts.append(m)
+        mesh = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
+        loaded = LoadedMesh(
+            mesh=mesh,
+            path=f"{robot.urdf_path}#{link}",
+            sha256="",
+            scale_to_m=1.0,
+            units_chosen="m",
+            n_vertices=len(mesh.vertices),
+            n_faces=len(mesh.faces),
+            bounds=np.asarray(mesh.bounds),
+            diameter=exact_diameter(np.asarray(mesh.vertices)),
+        )
+        ks = seed_keypoints(loaded, method, n_per_link, seed=seed + i, views=views)
+        for j, k in enumerate(ks.keypoints):
+            out.append(LinkKeypoint(f"{link}/{method}{j:02d}", link, np.asarray(k.xyz, dtype=np.float64)))
+    return out
+
+
 def keypoint_set(robot: Robot, kps: list[LinkKeypoint], urdf_sha256: str):
     """The keyloc.keypoints v1 set for link keypoints: xyz in each keypoint's link frame, `link` set."""
     from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef, Seeder
