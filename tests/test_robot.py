@@ -17,6 +17,7 @@ from scene_server.convert.robot import (
     project_keypoints,
 )
 from scene_server.generate.robot_keypoints import joint_origin_keypoints
+from scene_server.geometry import look_at
 from scene_server.robot import load_robot
 
 READY = np.array([0, -0.785, 0, -2.356, 0, 1.571, 0.785, 0.0])
@@ -30,17 +31,6 @@ def panda(shared_data):
 @pytest.fixture(scope="module")
 def kps(panda):
     return joint_origin_keypoints(panda, "panda_hand")
-
-
-def _look_at(eye, target, up):
-    """T_cam_world for an OpenCV camera at `eye` looking at `target` (z forward, y down)."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ eye
 
 
 def _rpy(r, p, y):
@@ -122,7 +112,7 @@ def test_link_id_buffer_gives_self_occlusion_where_a_known_link_covers_a_joint(p
 
     K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
     eye = np.array([0.0, 0.0, 2.0])
-    R, t = _look_at(eye, np.array([0.1, 0, 0.4]), np.array([1.0, 0, 0]))
+    R, t = look_at(eye, np.array([0.1, 0, 0.4]), np.array([1.0, 0, 0]))
     meshes = panda.link_meshes("collision")
     objects, owners = robot_objects(panda, READY, meshes, R, t)
     with Renderer(640, 480) as r:
@@ -151,7 +141,7 @@ def test_link_id_buffer_gives_self_occlusion_where_a_known_link_covers_a_joint(p
 
 def test_pnp_from_perfect_keypoints_recovers_camera_to_base(panda, kps):
     K = np.array([[615.0, 0, 320.0], [0, 615.0, 240.0], [0, 0, 1]])
-    R, t = _look_at(np.array([1.6, 0.4, 0.6]), np.array([0.1, 0, 0.4]), np.array([0, 0, 1.0]))
+    R, t = look_at(np.array([1.6, 0.4, 0.6]), np.array([0.1, 0, 0.4]), np.array([0, 0, 1.0]))
     q = np.array([0.3, -0.5, 0.2, -2.0, 0.4, 1.9, 0.5, 0.02])
     links = [k.link for k in kps]
     xyz = np.zeros((len(kps), 3))
@@ -164,7 +154,7 @@ def test_pnp_from_perfect_keypoints_recovers_camera_to_base(panda, kps):
 def test_pnp_under_pixel_noise_stays_within_its_bound(panda, kps):
     """1 px noise, 7 keypoints, camera 1.7 m away: the median error over 50 trials stays under 2 deg and 5 cm."""
     K = np.array([[615.0, 0, 320.0], [0, 615.0, 240.0], [0, 0, 1]])
-    R, t = _look_at(np.array([1.6, 0.4, 0.6]), np.array([0.1, 0, 0.4]), np.array([0, 0, 1.0]))
+    R, t = look_at(np.array([1.6, 0.4, 0.6]), np.array([0.1, 0, 0.4]), np.array([0, 0, 1.0]))
     q = np.array([0.3, -0.5, 0.2, -2.0, 0.4, 1.9, 0.5, 0.02])
     links = [k.link for k in kps]
     xyz = np.zeros((len(kps), 3))
@@ -181,7 +171,7 @@ def test_pnp_under_pixel_noise_stays_within_its_bound(panda, kps):
 
 def test_first_order_prior_covariance_matches_sampling(panda, kps):
     K = np.array([[615.0, 0, 320.0], [0, 615.0, 240.0], [0, 0, 1]])
-    R, t = _look_at(np.array([1.6, 0.4, 0.6]), np.array([0.1, 0, 0.4]), np.array([0, 0, 1.0]))
+    R, t = look_at(np.array([1.6, 0.4, 0.6]), np.array([0.1, 0, 0.4]), np.array([0, 0, 1.0]))
     links = [k.link for k in kps]
     xyz = np.zeros((len(kps), 3))
     model = KinematicErrorModel(sigma_q=0.01, sigma_R=np.deg2rad(0.5), sigma_t=0.005)
@@ -203,7 +193,7 @@ def test_stretched_arm_gives_a_large_pose_covariance_not_false_confidence(panda,
     8 cm link offsets) leave the rotation about that line weakly observed, and cov6 says so: with 1 px keypoint
     noise its largest rotation standard deviation is over 1 degree, more than 3x that of the bent ready pose."""
     K = np.array([[615.0, 0, 320.0], [0, 615.0, 240.0], [0, 0, 1]])
-    R, t = _look_at(np.array([1.8, 0.3, 0.6]), np.array([0.0, 0, 0.5]), np.array([0, 0, 1.0]))
+    R, t = look_at(np.array([1.8, 0.3, 0.6]), np.array([0.0, 0, 0.5]), np.array([0, 0, 1.0]))
     links = [k.link for k in kps]
     xyz = np.zeros((len(kps), 3))
     cov_px = np.tile(np.eye(2), (len(kps), 1, 1))

@@ -10,19 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
+from scene_server.geometry import look_at
 from tests.conftest import REPO
 
 READY = [0, -0.785, 0, -2.356, 0, 1.571, 0.785, 0.0]
-
-
-def _look_at(eye, target, up):
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return R, -R @ eye
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +30,7 @@ def robot_files(shared_data, tmp_path_factory, scene_service, nn_service):
     ks = keypoint_set(panda, kps, urdf_sha256(panda.urdf_path))
     (tmp / "kp.json").write_text(json.dumps(ks.to_json()))
     K = np.array([[615.0, 0, 319.5], [0, 615.0, 239.5], [0, 0, 1]])
-    R, t = _look_at(np.array([1.6, 0.4, 0.6]), np.array([0.1, 0, 0.4]), np.array([0, 0, 1.0]))
+    R, t = look_at(np.array([1.6, 0.4, 0.6]), np.array([0.1, 0, 0.4]), np.array([0, 0, 1.0]))
     cam = {"K": K.tolist(), "width": 640, "height": 480, "T_cam_base": {"R": R.tolist(), "t": t.tolist()}}
     (tmp / "cam.json").write_text(json.dumps(cam))
     (tmp / "joints.json").write_text(

@@ -193,6 +193,32 @@ def keypoint_ground_truth(
     return uv, z, vis
 
 
+def extra_objects(params) -> list:
+    """The frame's distractors and occluders as SceneObjects (obj_id 1000 + k)."""
+    from scene_server.render import SceneObject
+
+    return [
+        SceneObject(mesh=extra_mesh(e), R=np.asarray(e.R), t=np.asarray(e.t), obj_id=1000 + k)
+        for k, e in enumerate(params.extras)
+    ]
+
+
+def frame_lights(params) -> list:
+    """The frame's recorded lights as renderer Lights."""
+    from scene_server.render import Light
+
+    return [
+        Light(
+            kind=li.kind,
+            direction=np.asarray(li.direction),
+            position=np.asarray(li.position),
+            color=np.asarray(li.color),
+            intensity=float(li.intensity),
+        )
+        for li in params.lights
+    ]
+
+
 def render_frame(
     renderer,
     params: FrameParams,
@@ -207,24 +233,14 @@ def render_frame(
 ) -> FrameGT:
     """Render `params` with `renderer` (a scene_server.render.Renderer of params' image size) and compute
     the ground truth of the target (`target_mesh` at params.R, params.t, with keypoints_xyz in its frame)."""
-    from scene_server.render import Light, SceneObject
+    from scene_server.render import SceneObject
 
     W, H = params.width, params.height
     K = params.K_array()
     R, t = params.pose()
     objects = [SceneObject(mesh=target_mesh, R=R, t=t, obj_id=obj_id)]
-    for k, e in enumerate(params.extras):
-        objects.append(SceneObject(mesh=extra_mesh(e), R=np.asarray(e.R), t=np.asarray(e.t), obj_id=1000 + k))
-    lights = [
-        Light(
-            kind=li.kind,
-            direction=np.asarray(li.direction),
-            position=np.asarray(li.position),
-            color=np.asarray(li.color),
-            intensity=float(li.intensity),
-        )
-        for li in params.lights
-    ]
+    objects += extra_objects(params)
+    lights = frame_lights(params)
     background = render_background(params.background, W, H, background_dir)
     res = renderer.render(
         objects,

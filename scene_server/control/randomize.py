@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from scene_server.geometry import uniform_rotation  # noqa: F401  (re-exported)
+
 ROTATION_MODES = ("so3", "bounds", "upright")
 BACKGROUND_MODES = ("procedural", "photos", "mixed")
 PROCEDURAL_KINDS = ("solid", "gradient", "noise", "texture")
@@ -360,20 +362,6 @@ def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
     k = k / np.linalg.norm(k)
     Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.eye(3) + math.sin(angle) * Kx + (1.0 - math.cos(angle)) * (Kx @ Kx)
-
-
-def uniform_rotation(rng: np.random.Generator) -> np.ndarray:
-    """Uniform on SO(3): a normalised 4-D Gaussian is a uniform unit quaternion (Shoemake)."""
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def uniform_unit_vector(rng: np.random.Generator) -> np.ndarray:

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .bop_writer import DEPTH_SCALE, FRAMES_PER_SCENE, DatasetWriter, atomic_write_json, scene_and_image
+from .groundtruth import extra_objects, frame_lights
 from .randomize import (
     BackgroundParams,
     ExtraObjectParams,
@@ -364,10 +365,9 @@ def render_robot_frame(
     `model` is the KinematicErrorModel of the prior covariance (default: the convert module's default)."""
     from scene_server.camera import project
     from scene_server.convert.robot import KinematicErrorModel, prior_with_covariance
-    from scene_server.render import Light, SceneObject
 
     from .backgrounds import render_background
-    from .groundtruth import extra_mesh, inside_image
+    from .groundtruth import inside_image
     from .robot_frames import keypoint_visibility, robot_objects
 
     W, H = params.width, params.height
@@ -376,18 +376,8 @@ def render_robot_frame(
     q = np.asarray(params.q, np.float64)
     objects, owners = robot_objects(robot, q, colored_link_meshes(meshes, params.robot_color), R, t)
     n_robot = len(objects)
-    for k, e in enumerate(params.extras):
-        objects.append(SceneObject(extra_mesh(e), np.asarray(e.R), np.asarray(e.t), obj_id=1000 + k))
-    lights = [
-        Light(
-            kind=li.kind,
-            direction=np.asarray(li.direction),
-            position=np.asarray(li.position),
-            color=np.asarray(li.color),
-            intensity=float(li.intensity),
-        )
-        for li in params.lights
-    ]
+    objects += extra_objects(params)
+    lights = frame_lights(params)
     bg = render_background(params.background, W, H, background_dir)
     res = renderer.render(
         objects, K, lights=lights, ambient=tuple(params.ambient), background=bg, antialias=antialias,

@@ -34,6 +34,8 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
+from scene_server.geometry import uniform_rotation
+
 from .keypoints_file import Keypoint, KeypointSet, MeshRef, Seeder
 from .raycast import raycast, visible_from
 
@@ -60,19 +62,6 @@ def default_min_spacing(diameter: float) -> float:
     return 0.02 * diameter
 
 
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def sample_views(
     mesh: trimesh.Trimesh, n_views: int, rng: np.random.Generator, size: int = VIEW_SIZE
 ) -> list[View]:
@@ -86,7 +75,7 @@ def sample_views(
     phi = np.arccos(1 - 2 * i / n_views)
     theta = np.pi * (1 + 5**0.5) * i
     dirs = np.column_stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)])
-    dirs = dirs @ _random_rotation(rng).T
+    dirs = dirs @ uniform_rotation(rng).T
     views = []
     for d in dirs:
         center = c + dist * d

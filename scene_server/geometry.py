@@ -1,0 +1,35 @@
+"""Small rotation helpers shared by the flows (OpenCV camera frame: x right, y down, z forward)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def uniform_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniform on SO(3): a normalised 4-D Gaussian is a uniform unit quaternion (Shoemake)."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def look_at(eye, target, up) -> tuple[np.ndarray, np.ndarray]:
+    """T_cam_world = (R, t) of an OpenCV camera at `eye` looking at `target`, with `up` pointing up in the image
+    (image y runs down, so the camera's y axis is the component of -up orthogonal to the viewing direction)."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    n = np.linalg.norm(x)
+    if n < 1e-12:
+        raise ValueError("look_at: up is parallel to the viewing direction")
+    x /= n
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ eye
