@@ -714,7 +714,7 @@ def merge(pieces_dir: Path, out_dir: Path) -> list[Path]:
     machines = {json.dumps(r["machine"]["cpu"]) + f" x{r['machine']['cpu_count']}" for r in rs}
     md.append(f"Machine(s): {', '.join(sorted(machines))}. Pieces: {len(rs)}.")
     md.append("")
-    md.append("What the numbers mean, where keyloc falls short and why: docs/readme/sim2real.md.")
+    md.append("What the numbers mean, where keyloc falls short and why: docs/guide/sim2real.md.")
     md.append("")
     exp1 = [r for r in rs if r["exp"] == "exp1"]
     exp2 = [r for r in rs if r["exp"] == "exp2"]
