@@ -73,11 +73,10 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="keyloc")
-    sub = parser.add_subparsers(dest="cmd", required=True)
-    add_parser(sub)
-    args = parser.parse_args(["stream", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    """`python -m clients.cmd_stream ...` = `keyloc stream ...`."""
+    from clients.cli import main as keyloc_main
+
+    return keyloc_main(["stream", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
