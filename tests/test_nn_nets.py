@@ -5,6 +5,7 @@ import torch
 import torchvision
 
 from nn_server.nets.common import MCDropout, build_model, model_names, repeat_state, set_mc_dropout
+from nn_server.uncertainty.mc_dropout import mc_forward
 
 torch.set_num_threads(1)
 
@@ -114,7 +115,7 @@ def test_repeat_state_tiles_the_batch_for_batched_sampling():
     assert torch.allclose(out[0], ref[0], atol=1e-5) and torch.allclose(out[3], ref[1], atol=1e-5)
 
 
-def test_mc_dropout_drops_activations_with_inverted_scaling_and_keeps_batchnorm_frozen():
+def test_mc_dropout_drops_activations_with_inverted_scaling():
     d = MCDropout(0.25).eval()
     x = torch.ones(100_000)
     assert torch.equal(d(x), x)
@@ -124,13 +125,33 @@ def test_mc_dropout_drops_activations_with_inverted_scaling_and_keeps_batchnorm_
     kept = y != 0
     assert torch.allclose(y[kept], torch.full_like(y[kept], 1 / 0.75))
     assert abs(kept.float().mean().item() - 0.75) < 0.01
-    m = build_model({"name": "hourglass", "num_keypoints": 3}).eval()
+
+
+def test_mc_sampling_of_a_model_left_in_train_mode_keeps_batchnorm_frozen():
+    # A trainer leaves its model in train() mode after a step; MC sampling must still use the running statistics
+    # (not update them, not normalise by the batch of passes) and hand the model back in train() mode.
+    torch.manual_seed(0)
+    m = build_model({"name": "hourglass", "num_keypoints": 3, "features": 16})
+    x = torch.rand(2, 3, 64, 64) * 5  # far from the initial running stats (mean 0, var 1)
     bn = next(mod for mod in m.modules() if isinstance(mod, torch.nn.BatchNorm2d))
-    before = bn.running_mean.clone()
-    set_mc_dropout(m, True)
     with torch.no_grad():
-        m(torch.rand(2, 3, 64, 64) * 5)
-    assert torch.equal(bn.running_mean, before)
+        m.train()
+        m(x)  # one train-mode pass moves the running statistics: the input is one that would move them
+    moved, count = bn.running_mean.clone(), int(bn.num_batches_tracked)
+    state = {k: v.clone() for k, v in m.state_dict().items()}
+    m.eval()
+    with torch.no_grad():
+        ref = m(x)["heatmaps"][-1]  # deterministic eval-mode output from the same running statistics
+    m.train()
+    out = mc_forward(m, x, t=4, seed=1)
+    assert m.training  # restored
+    assert int(bn.num_batches_tracked) == count and torch.equal(bn.running_mean, moved)
+    for k, v in m.state_dict().items():
+        assert torch.equal(v, state[k]), k
+    # eval-mode normalisation: the mean over passes is near the deterministic output (batch statistics of
+    # the 2-image batch would put it far away), and the passes differ (dropout is on)
+    assert not torch.equal(out.heatmaps[0], out.heatmaps[1])
+    assert (out.heatmaps.mean(0) - ref).abs().max() < 0.5 * ref.abs().max()
 
 
 def test_unknown_config_fields_are_rejected():

@@ -69,14 +69,41 @@ def test_moments_recovers_known_sigma(sigma):
     assert np.percentile(errs, 95) <= 0.05
 
 
+def binarised_moments(b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The paper's uncorrected estimate, computed here: the level set B >= 0.6 max(B), each cell weight 1,
+    second moments about c (cells**2)."""
+    ii, jj = np.nonzero(b >= 0.6 * b.max())
+    d = np.stack([jj - c[0], ii - c[1]], axis=1)
+    return d.T @ d / len(d)
+
+
 def test_moments_paper_corrected_within_15_percent_at_3_cells():
     def est(b, c):
         return C.moments_paper(b, c, stride=1) - C.quantisation_floor(1)
 
     errs = relative_errors(est, 3.0, 200, seed=3)
     assert np.percentile(errs, 95) <= 0.15
-    # The uncorrected binarised moments are ~4x too small: the correction is what makes them usable.
     assert np.median(errs) < 0.1
+
+
+def test_moments_paper_uncorrected_are_about_4x_too_small_and_the_correction_is_r2_over_4():
+    # The uniform disk r**2 <= R, R = -2 ln 0.6, has per-axis second moment R/4 = 0.2554 of the Gaussian's
+    # (whitened): the binarised moments are ~1/3.9 of Sigma, and moments_paper divides exactly that factor out.
+    factor = -2.0 * math.log(0.6) / 4.0
+    rng = np.random.default_rng(3)
+    ratio = []
+    for _ in range(200):
+        s = random_sigma(rng, 3.0)
+        c = np.array([24.0, 24.0]) + rng.uniform(-0.5, 0.5, 2)
+        b = gaussian_map(s, c)
+        raw = binarised_moments(b, c)
+        ratio.append(np.trace(raw) / np.trace(s))
+        np.testing.assert_allclose(
+            C.moments_paper(b, c, stride=1) - np.eye(2) / 12.0, raw / factor, atol=1e-9
+        )
+    ratio = np.array(ratio)
+    assert np.median(ratio) == pytest.approx(factor, rel=0.03)  # measured 0.258 (cell counting)
+    assert 0.9 * factor <= np.percentile(ratio, 5) and np.percentile(ratio, 95) <= 1.1 * factor
 
 
 def test_moments_in_input_pixels_from_rendered_target():
