@@ -68,15 +68,26 @@ def test_kill_9_mid_request_times_out_within_deadline_then_recovers(service_fact
     port = sp.endpoint.rsplit(":", 1)[1]
     c = Client(sp.endpoint, retries=2)
     assert c.ping()["pong"]
-    os.kill(sp.proc.pid, signal.SIGSTOP)  # the request below is then surely in flight when the kill lands
+    os.kill(sp.proc.pid, signal.SIGSTOP)  # stopped, it cannot answer: the request stays pending
+    killed_at = []
+
+    def kill9() -> None:
+        os.kill(sp.proc.pid, signal.SIGKILL)
+        killed_at.append(time.monotonic())
+
+    import threading
+
+    timer = threading.Timer(0.3, kill9)  # lands during the first of the two 0.5 s attempts
     t0 = time.monotonic()
-    with pytest.raises(ServiceTimeout):
-        # echo is idempotent: 2 attempts of 0.5 s each
-        c.call("echo", {}, {"a": np.zeros(3)}, timeout_s=0.5)
-        # (unreached) the kill happens while the client waits
+    timer.start()
+    with pytest.raises(ServiceTimeout) as e:
+        c.call("echo", {}, {"a": np.zeros(3)}, timeout_s=0.5)  # echo is idempotent: 2 attempts of 0.5 s
     elapsed = time.monotonic() - t0
-    sp.kill(signal.SIGKILL)
-    assert elapsed < 2 * 0.5 + 0.5, f"took {elapsed:.2f} s"
+    timer.join()
+    assert killed_at and killed_at[0] - t0 < 0.5  # the kill landed while the request was pending
+    assert sp.proc.wait(timeout=5) == -signal.SIGKILL
+    assert 2 * 0.5 <= elapsed < 2 * 0.5 + 0.5, f"took {elapsed:.2f} s"
+    assert sp.endpoint in str(e.value) and "2 attempts" in str(e.value)
     sp2 = service_factory("scene_server", bind=f"tcp://127.0.0.1:{port}")
     assert sp2.endpoint == sp.endpoint
     assert c.call("echo", {}, {"a": np.ones(3)})[1]["a"].tolist() == [1.0, 1.0, 1.0]
