@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 import struct
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -58,6 +59,7 @@ class DecodeBranch:
     HEADER_NOT_JSON = "header_not_json"
     HEADER_NOT_OBJECT = "header_not_object"
     HEADER_NONFINITE = "header_nonfinite"
+    HEADER_NOT_UNICODE = "header_not_unicode"
     VERSION_MISSING = "version_missing"
     VERSION_MISMATCH = "version_mismatch"
     OP_INVALID = "op_invalid"
@@ -142,7 +144,13 @@ class Message:
 
 def _json_bytes(obj: dict) -> bytes:
     # allow_nan=False: JSON has no NaN; a handler that produces one is a bug reported as `internal`.
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False, ensure_ascii=False).encode("utf-8")
+    text = json.dumps(obj, separators=(",", ":"), allow_nan=False, ensure_ascii=False)
+    try:
+        return text.encode("utf-8")
+    except UnicodeEncodeError:
+        # A lone surrogate (decode rejects them in requests, but a handler may build one) has no UTF-8 form;
+        # ASCII escapes keep the reply valid JSON instead of failing to send any reply.
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("ascii")
 
 
 def encode_image(img: Image) -> bytes:
@@ -227,6 +235,19 @@ def _reject_nonfinite(token: str) -> Any:
     raise ValueError(token)
 
 
+# A \uD800-\uDFFF escape is the only way JSON text that is valid UTF-8 can carry a lone surrogate; this cheap scan
+# decides whether the exact (costlier) check has to run.
+_SURROGATE_ESCAPE = re.compile(rb"\\u[dD][89a-fA-F]")
+
+
+def _is_unicode_text(header: dict) -> bool:
+    try:
+        json.dumps(header, ensure_ascii=False).encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def parse_header(frame: memoryview) -> dict:
     """Frame 0 -> a JSON object, bounded in size, with NaN/Infinity rejected."""
     if frame.nbytes > MAX_HEADER_BYTES:
@@ -236,8 +257,9 @@ def parse_header(frame: memoryview) -> dict:
             f"header is {frame.nbytes} bytes; the limit is {MAX_HEADER_BYTES}",
             "header",
         )
+    raw = bytes(frame)
     try:
-        text = bytes(frame).decode("utf-8")
+        text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise _reject("bad_request", DecodeBranch.HEADER_NOT_UTF8, "header is not UTF-8", "header") from None
     try:
@@ -256,6 +278,15 @@ def parse_header(frame: memoryview) -> dict:
         ) from None
     if not isinstance(header, dict):
         raise _reject("bad_request", DecodeBranch.HEADER_NOT_OBJECT, "header must be a JSON object", "header")
+    # A lone UTF-16 surrogate escape decodes to a str that cannot be encoded again: an id or op holding one would
+    # make the reply unsendable, so the header is refused as a whole.
+    if _SURROGATE_ESCAPE.search(raw) and not _is_unicode_text(header):
+        raise _reject(
+            "bad_request",
+            DecodeBranch.HEADER_NOT_UNICODE,
+            "header holds a lone UTF-16 surrogate escape (\\ud800-\\udfff without its pair)",
+            "header",
+        )
     return header
 
 
@@ -373,15 +404,19 @@ def _declared_sizes(descs: list, nframes: int) -> list[tuple[str, str, tuple[int
     total = 0
     for i, entry in enumerate(descs):
         name, dtype, shape, encoding = _check_buffer_entry(i, entry, names)
-        elements = math.prod(shape)
-        if elements > MAX_ELEMENTS:
+        # Zero dimensions are left out of the count: a shape like [2**63, 0] holds no element but no array can
+        # have it (numpy refuses any shape whose non-zero dimensions multiply past its index range).
+        extent = math.prod(d for d in shape if d)
+        if extent > MAX_ELEMENTS:
             raise _reject(
                 "too_large",
                 DecodeBranch.BUFFER_ELEMENTS,
-                f"buffer {name!r} declares {elements} elements; the limit is {MAX_ELEMENTS}",
+                # (the product itself is not printed: it may have more digits than Python converts to text)
+                f"buffer {name!r}: the non-zero dimensions of its shape multiply to more than {MAX_ELEMENTS} "
+                f"(the element limit)",
                 f"buffers[{i}].shape",
             )
-        nbytes = elements * _ITEMSIZE[dtype]
+        nbytes = math.prod(shape) * _ITEMSIZE[dtype]
         if nbytes > MAX_BUFFER_BYTES:
             raise _reject(
                 "too_large",
