@@ -6,13 +6,17 @@ guide's asynchronous-server pattern. The worker hands its finished reply back to
 PUSH/PULL pair, because a ZeroMQ socket must only be used by one thread.
 
 - A malformed request gets an error reply; nothing in it can stop the loop.
-- The last 256 replies are remembered by request id; a repeated id (a Lazy Pirate resend) is answered from that
-  memory without running the op again, also when the first copy is still running.
+- The last 256 replies are remembered by request id together with a digest of the request's header frame; a
+  repeated id with the same digest (a Lazy Pirate resend: the same frames on a new socket) is answered from that
+  memory without running the op again, also when the first copy is still running. A repeated id with another
+  digest (another client, or other args) is refused with bad_request (field "id"): it must not get a reply that
+  was computed for someone else's request.
 - A second long op while one runs gets `busy` with `retry_after_ms`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -46,6 +50,13 @@ REPLY_MEMORY = 256
 REPLY_MEMORY_BYTES = 64 * 1024 * 1024
 
 
+def request_digest(header_frame: Any) -> bytes:
+    """The reply memory's key beside the id: a 128-bit BLAKE2b of the request's header frame (its op, args and
+    buffer descriptors; the buffer bytes are not read). A resend carries the same frames, so the same digest.
+    BLAKE2b runs at about 1 GB/s, a few microseconds for a typical header."""
+    return hashlib.blake2b(E._frame_view(header_frame), digest_size=16).digest()
+
+
 @dataclass
 class _Op:
     name: str
@@ -65,9 +76,12 @@ class Service:
         self.ops: dict[str, _Op] = {}
         self.info_extra = info_extra
         self._stop = threading.Event()
-        self._replies: OrderedDict[str, tuple[list, int]] = OrderedDict()
+        self._replies: OrderedDict[str, tuple[bytes, list, int]] = (
+            OrderedDict()
+        )  # id -> (digest, reply, bytes)
         self._replies_bytes = 0
-        self._inflight: dict[str, list[list[bytes]]] = {}  # id -> routing envelopes waiting for it
+        # id -> (digest, routing envelopes waiting for the long op's reply)
+        self._inflight: dict[str, tuple[bytes, list[list[bytes]]]] = {}
         self._long_running: str | None = None
         self._long_started = 0.0
         self._work: list = []
@@ -149,19 +163,29 @@ class Service:
             log.error("op %s failed:\n%s", op.name, traceback.format_exc())
             return E.encode_error(op.name, msg.id, OpError("internal", f"{type(e).__name__}: {e}"))
 
+    def _decode(self, frames: list) -> tuple[Message | None, list | None]:
+        """(message, None), or (None, error reply) for a message that does not decode. Never raises."""
+        try:
+            return E.decode_request(frames), None
+        except OpError as e:
+            error = e
+        except Exception as e:  # a bug in decode must not stop the service: answer `internal`, keep serving
+            log.error("decode failed:\n%s", traceback.format_exc())
+            error = OpError("internal", f"decode failed: {type(e).__name__}: {str(e)[:200]}")
+        self.stats["errors"] += 1
+        header_op, header_id = None, None
+        try:
+            header_op, header_id = E.recover_op_id(E.parse_header(E._frame_view(frames[0])))
+        except Exception:  # the header itself is unreadable: op and id are null in the reply
+            pass
+        return None, E.encode_error(header_op, header_id, error)
+
     def handle(self, frames: list) -> tuple[Message | None, list | None]:
         """Decode, and run a short op at once: (message, reply frames). For a long op the reply is None and the
         caller queues it. A message that does not decode gives (None, error reply)."""
-        try:
-            msg = E.decode_request(frames)
-        except OpError as e:
-            self.stats["errors"] += 1
-            header_op, header_id = None, None
-            try:
-                header_op, header_id = E.recover_op_id(E.parse_header(E._frame_view(frames[0])))
-            except (OpError, IndexError):
-                pass
-            return None, E.encode_error(header_op, header_id, e)
+        msg, error = self._decode(frames)
+        if msg is None:
+            return None, error
         return msg, self._dispatch(msg)
 
     def _dispatch(self, msg: Message) -> list | None:
@@ -198,18 +222,28 @@ class Service:
         with self._work_cv:
             self._work_cv.notify_all()
 
-    def _remember(self, id_: str, reply: list) -> None:
+    def _remember(self, id_: str, digest: bytes, reply: list) -> None:
         size = E.frames_nbytes(reply)
         if size > REPLY_MEMORY_BYTES // 4:
             return
         old = self._replies.pop(id_, None)
         if old is not None:
-            self._replies_bytes -= old[1]
-        self._replies[id_] = (reply, size)
+            self._replies_bytes -= old[2]
+        self._replies[id_] = (digest, reply, size)
         self._replies_bytes += size
         while len(self._replies) > REPLY_MEMORY or self._replies_bytes > REPLY_MEMORY_BYTES:
-            _, (_, dropped) = self._replies.popitem(last=False)
+            _, (_, _, dropped) = self._replies.popitem(last=False)
             self._replies_bytes -= dropped
+
+    def _id_reused(self, msg: Message) -> list:
+        self.stats["errors"] += 1
+        err = OpError(
+            "bad_request",
+            f"id {msg.id!r} was already used for a different request (another op, args or buffers); "
+            "a resend must repeat the same frames, a new request needs a new id",
+            "id",
+        )
+        return E.encode_error(msg.op, msg.id, err)
 
     def _send(self, envelope: list, reply: list) -> None:
         try:
@@ -258,7 +292,10 @@ class Service:
                 if self._done in events:
                     self._finish_long()
                 if self._sock in events:
-                    self._receive_one()
+                    try:
+                        self._receive_one()
+                    except Exception:  # the last line of defence: log, and keep serving the others
+                        log.error("request handling failed:\n%s", traceback.format_exc())
         finally:
             self.stop()
             worker.join(timeout=2)
@@ -270,8 +307,9 @@ class Service:
         id_ = frames[0].bytes.decode()
         reply = frames[1:]
         self._long_running = None
-        self._remember(id_, reply)
-        for envelope in self._inflight.pop(id_, []):
+        digest, envelopes = self._inflight.pop(id_)
+        self._remember(id_, digest, reply)
+        for envelope in envelopes:
             self._send(envelope, reply)
 
     def _receive_one(self) -> None:
@@ -280,19 +318,25 @@ class Service:
         if len(frames) < 2:
             return  # nothing beyond a routing id: no reply is possible
         envelope, body = self._split_envelope(frames)
-        msg, reply = self.handle_or_remember(body)
+        digest = request_digest(body[0]) if body else b""  # (an empty body is refused by decode)
+        msg, reply = self.handle_or_remember(body, digest)
         if msg is None or reply is not None:
             if reply is not None:
                 self._send(envelope, reply)
             return
-        if msg.id in self._inflight:  # a resend of the long op still running: answer both when it is done
+        inflight = self._inflight.get(msg.id)
+        if inflight is not None:
+            if inflight[0] != digest:
+                self._send(envelope, self._id_reused(msg))
+                return
+            # a resend of the long op still running: answer both when it is done
             self.stats["resent"] += 1
-            self._inflight[msg.id].append(envelope)
+            inflight[1].append(envelope)
             return
         reply = self._dispatch(msg)
         if reply is not None:
             if not self._is_busy_reply(reply):
-                self._remember(msg.id, reply)
+                self._remember(msg.id, digest, reply)
             self._send(envelope, reply)
             return
         # a long op
@@ -308,28 +352,26 @@ class Service:
             return
         self._long_running = msg.op
         self._long_started = time.monotonic()
-        self._inflight[msg.id] = [envelope]
+        self._inflight[msg.id] = (digest, [envelope])
         with self._work_cv:
             self._work.append((self.ops[msg.op], msg))
             self._work_cv.notify()
 
-    def handle_or_remember(self, body: list) -> tuple[Message | None, list | None]:
+    def handle_or_remember(
+        self, body: list, digest: bytes | None = None
+    ) -> tuple[Message | None, list | None]:
         """Decode; a repeated id is answered from the reply memory. Returns (msg, reply) where reply is set when
-        the answer is already known (an error or a remembered reply), and None when the op must run."""
-        try:
-            msg = E.decode_request(body)
-        except OpError as e:
-            self.stats["errors"] += 1
-            header_op, header_id = None, None
-            try:
-                header_op, header_id = E.recover_op_id(E.parse_header(E._frame_view(body[0])))
-            except (OpError, IndexError):
-                pass
-            return None, E.encode_error(header_op, header_id, e)
+        the answer is already known (an error, a remembered reply, or the refusal of an id reused for another
+        request), and None when the op must run. `digest`: request_digest(body[0]), if already computed."""
+        msg, error = self._decode(body)
+        if msg is None:
+            return None, error
         remembered = self._replies.get(msg.id)
         if remembered is not None:
+            if remembered[0] != (digest if digest is not None else request_digest(body[0])):
+                return msg, self._id_reused(msg)
             self.stats["resent"] += 1
-            return msg, remembered[0]
+            return msg, remembered[1]
         return msg, None
 
     @staticmethod

@@ -218,16 +218,17 @@ def test_the_reply_memory_keeps_small_replies_and_a_byte_budget():
     from protocol.service import REPLY_MEMORY, REPLY_MEMORY_BYTES, Service
 
     svc = Service("scene_server", "test")
+    digest = b"d" * 16
     for i in range(REPLY_MEMORY + 10):
-        svc._remember(f"id-{i}", E.encode_reply("ping", f"id-{i}", {"pong": True}))
+        svc._remember(f"id-{i}", digest, E.encode_reply("ping", f"id-{i}", {"pong": True}))
     assert len(svc._replies) == REPLY_MEMORY and "id-0" not in svc._replies and "id-265" in svc._replies
     big = np.zeros(REPLY_MEMORY_BYTES // 8, np.uint8)  # 8 MiB: within a quarter of the budget
     for i in range(12):
-        svc._remember(f"big-{i}", E.encode_reply("echo", f"big-{i}", {}, {"a": big}))
+        svc._remember(f"big-{i}", digest, E.encode_reply("echo", f"big-{i}", {}, {"a": big}))
     assert (
         svc._replies_bytes <= REPLY_MEMORY_BYTES and "big-11" in svc._replies and "big-0" not in svc._replies
     )
     svc._remember(
-        "huge", E.encode_reply("echo", "huge", {}, {"a": np.zeros(REPLY_MEMORY_BYTES // 2, np.uint8)})
+        "huge", digest, E.encode_reply("echo", "huge", {}, {"a": np.zeros(REPLY_MEMORY_BYTES // 2, np.uint8)})
     )
     assert "huge" not in svc._replies
