@@ -197,7 +197,7 @@ class GenerateOps:
                 "hit": rc.hit.tolist(),
                 "xyz": [p.tolist() if h else None for p, h in zip(rc.xyz, rc.hit)],
                 "normal": [p.tolist() if h else None for p, h in zip(rc.normal, rc.hit)],
-                "face": rc.face.tolist(),
+                "face": [int(f) if h else None for f, h in zip(rc.face, rc.hit)],
                 "z": [float(z) if h else None for z, h in zip(rc.z, rc.hit)],
             }, {}
         return {"n": len(uv), "n_hit": int(rc.hit.sum())}, {
