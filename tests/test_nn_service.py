@@ -92,9 +92,15 @@ def test_stream_train_predict_save_load(nn, tmp_path):
     assert (tmp_path / "m.ckpt").exists() and (tmp_path / "m.png").exists()
     ld, _ = nn.call("load", {"path": sv["path"]})
     assert ld["model"]["step"] == sv["step"]
-    pr2, _ = nn.call("predict", {}, {"image": frames[0].image})
-    pr3, _ = nn.call("predict", {}, {"image": frames[0].image})
-    assert pr2["keypoints"][0]["uv"] == pr3["keypoints"][0]["uv"]
+    # The loaded model is the saved one: its predictions are those of the checkpoint rebuilt in this process
+    # (a second frame, and the first again: the loaded model does not drift between requests).
+    ref = Trainer.from_checkpoint(sv["path"])
+    assert ref.step_count == sv["step"] >= 5
+    for s in (frames[0], synth_frames(1, seed=11)[0], frames[0]):
+        pr2, bufs2 = nn.call("predict", {"t": 1, "return_heatmaps": True}, {"image": s.image})
+        want = ref.predict_arrays(s.image, bf16=False)
+        np.testing.assert_allclose([kp["uv"] for kp in pr2["keypoints"]], want["uv"], atol=1e-4)
+        np.testing.assert_allclose(bufs2["heatmaps"], np.clip(want["heatmaps"], 0, None), atol=1e-5)
 
 
 BAD_PREDICT = [
