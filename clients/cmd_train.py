@@ -1,9 +1,13 @@
-"""`keyloc train --dataset DIR --out model.ckpt [--steps S | --minutes M] [--resume]`: offline training.
+"""`keyloc train --dataset DIR --out model.ckpt [--steps S | --minutes M] [--resume | --overwrite]`: offline training.
 
 In-process (no service needed). Writes the checkpoint (--out, atomically, every --ckpt-every steps and at the
 end), a CSV log (<out>.csv) and a loss/PCK curve (<out>.png). --resume continues from --out: weights, optimizer,
 step and every RNG come back, and the batches are a function of the step, so in deterministic mode the losses
-continue exactly as if the run had not stopped. Under torchrun it trains with DDP (nn_server/distributed.py).
+continue exactly as if the run had not stopped. An existing --out is never replaced silently: without --resume
+the command refuses it unless --overwrite is given. Under torchrun it trains with DDP (nn_server/distributed.py).
+
+Errors (a missing dataset, an unreadable checkpoint, a keypoint set that is not the dataset's) are one line on
+stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -16,7 +20,12 @@ from pathlib import Path
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("train", help="train a keypoint network offline on a keyloc/BOP dataset")
+    p = subparsers.add_parser(
+        "train",
+        help="train a keypoint network offline on a keyloc/BOP dataset",
+        description="Train a keypoint network offline on a keyloc/BOP dataset. It refuses to replace an "
+        "existing --out unless --resume (continue it) or --overwrite (start again) is given.",
+    )
     _add_args(p)
     p.set_defaults(func=run)
 
@@ -27,11 +36,21 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--steps", type=int, help="train until this global step (default 1000)")
     g.add_argument("--minutes", type=float, help="train for this many minutes")
-    p.add_argument("--resume", action="store_true", help="continue from --out if it exists")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue from --out if it exists")
+    g.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start a new run even if --out exists, replacing it (without --resume or --overwrite, train "
+        "refuses to replace an existing --out)",
+    )
     p.add_argument("--split", default=None, help="dataset split folder (default: the only one)")
     p.add_argument("--obj-id", type=int, default=None)
     p.add_argument(
-        "--keypoints", default=None, help="keypoint set file (default DIR/keypoints/obj_%%06d.json)"
+        "--keypoints",
+        default=None,
+        help="keypoint set file (default DIR/keypoints/obj_%%06d.json); it must be the set the dataset was "
+        "made with (same sha256 as DIR/keypoints and manifest.json)",
     )
     p.add_argument("--model", default="hourglass", help="hourglass | filtering | resnet_reg | roked | dream")
     p.add_argument("--model-config", default="{}", help="JSON overrides of the model config")
@@ -61,7 +80,29 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
 
+class TrainError(Exception):
+    """A run that cannot start as asked; the message is the one line the command prints."""
+
+
 def run(args: argparse.Namespace) -> int:
+    from nn_server.checkpoint import CheckpointError
+
+    try:
+        return _run(args)
+    except (TrainError, CheckpointError, ValueError, OSError) as e:
+        # ValueError covers DatasetError (bop_reader) and KeypointSetMismatch (nn_server/dataset.py)
+        print(f"keyloc train: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if out.exists() and not (args.resume or args.overwrite):
+        raise TrainError(
+            f"{out} exists: pass --resume to continue that run or --overwrite to replace it with a new one"
+        )
+    if out.is_dir():
+        raise TrainError(f"--out {out} is a folder; give the checkpoint file to write")
     from protocol.threads import configure_threads
 
     configure_threads(use_torch=False)  # KEYLOC_THREADS, before torch is imported (--threads overrides)
@@ -75,9 +116,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    info = D.init_distributed()
-    out = Path(args.out)
     refs, kset, obj_id = index_dataset(args.dataset, args.split, args.obj_id, args.keypoints)
+    info = D.init_distributed()
     # validation split: a fixed, seed-determined subset, the same on every rank and after a resume
     order = np.random.default_rng(12345 + args.seed).permutation(len(refs))
     n_val = int(round(args.val_fraction * len(refs))) if len(refs) >= 10 else 0

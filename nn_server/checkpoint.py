@@ -1,4 +1,4 @@
-"""The `keyloc.ckpt` checkpoint (CONTRACTS.md): torch.save of tensors and plain types only, written atomically
+"""The `keyloc.ckpt` checkpoint (docs/formats.md): torch.save of tensors and plain types only, written atomically
 (*.tmp, fsync, os.replace) and read back with torch.load(weights_only=True).
 
 Fields: format, version, model_config, state_dict, optimizer, scheduler, step, keypoints_sha256, input, heatmap,
@@ -81,9 +81,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # torch raises RuntimeError, UnpicklingError, EOFError, ... for damaged files
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CheckpointError(
-            f"{path}: not a readable keyloc checkpoint (corrupt or truncated?): {first}"
+            f"{path}: not a readable keyloc checkpoint (corrupt or truncated?): {_unreadable_reason(path, e)}"
         ) from e
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a {FORMAT} file")
@@ -95,6 +94,29 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks fields {missing}")
     return ckpt
+
+
+# torch.save's archive format is a zip file; a keyloc checkpoint is never anything else.
+_ZIP_MAGIC = b"PK\x03\x04"
+# Phrases of torch's weights-only refusal: its text advises loading with weights_only=False (running arbitrary
+# code from the file). keyloc never loads a checkpoint that way and must never pass that advice on.
+_UNSAFE_ADVICE = ("weights_only", "weights only", "trust", "safe_globals")
+
+
+def _unreadable_reason(path: Path, e: Exception) -> str:
+    """One line on why torch.load refused the file, in keyloc's words."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_ZIP_MAGIC))
+    except OSError as oe:
+        return f"cannot read it ({oe.strerror})"
+    if head != _ZIP_MAGIC:
+        return "it is not a torch.save archive (no zip signature)"
+    text = " ".join(str(e).split())
+    if any(p in text.lower() for p in _UNSAFE_ADVICE):
+        return "it holds Python objects other than tensors and plain types, which keyloc never loads"
+    # e.g. "PytorchStreamReader failed reading zip archive: failed finding central directory" (a truncated file)
+    return text.split(". ")[0][:200] or type(e).__name__
 
 
 def _json_bytes(obj: object) -> torch.Tensor:

@@ -1,9 +1,13 @@
-"""Training samples from a keyloc or BOP dataset folder (layout in CONTRACTS.md), for offline training.
+"""Training samples from a keyloc or BOP dataset folder (layout in docs/formats.md), for offline training.
 
 Reading goes through the Control flow's reader (scene_server.control.bop_reader.Dataset), which converts BOP's mm
 to metres at the boundary. Per annotated instance of the chosen object:
 - keypoints: scene_kp.json's uv/vis when present (keyloc datasets); otherwise the keypoint set
   (DIR/keypoints/obj_%06d.json, or a given file) projected with the GT pose, vis 4 "unknown" (0 outside the image);
+- a keypoint set given explicitly must be the dataset's own: its sha256 must be its canonical hash, and equal the
+  hash of DIR/keypoints/obj_%06d.json and of manifest.json's identity where the dataset has them, and it must have
+  as many keypoints as scene_kp.json (otherwise the checkpoint would carry one set's hash while the network learnt
+  another set's keypoints);
 - box: bbox_visib (else bbox_obj) of scene_gt_info.json ([x, y, w, h] with w = x_max - x_min, as in bop_toolkit),
   as (x0, y0, x1, y1), for crop mode;
 - prior: scene_prior.json's pose, projected to prior_uv (prior_valid where in front of the camera).
@@ -42,15 +46,59 @@ class KeypointSet:
 
 
 def read_keypoint_set(path: str | Path) -> KeypointSet:
-    d = json.loads(Path(path).read_text())
-    if d.get("format") != "keyloc.keypoints":
+    """names, xyz and sha256 of a keyloc.keypoints file; ValueError (one line) when it cannot be read."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the keypoint set ({e.strerror})") from None
+    except ValueError as e:
+        raise ValueError(f"{path}: not JSON ({e})") from None
+    if not isinstance(d, dict) or d.get("format") != "keyloc.keypoints":
         raise ValueError(f"{path}: not a keyloc.keypoints file")
-    kps = d["keypoints"]
-    return KeypointSet(
-        [k["name"] for k in kps],
-        np.asarray([k["xyz"] for k in kps], dtype=np.float64),
-        str(d.get("sha256", "")),
-    )
+    try:
+        kps = d["keypoints"]
+        names = [str(k["name"]) for k in kps]
+        xyz = np.asarray([k["xyz"] for k in kps], dtype=np.float64).reshape(len(kps), 3)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: malformed keypoints list ({type(e).__name__}: {e})") from None
+    return KeypointSet(names, xyz, str(d.get("sha256", "")))
+
+
+class KeypointSetMismatch(ValueError):
+    """A keypoint-set file that is not the set the dataset was made with (or whose sha256 is wrong)."""
+
+
+def check_keypoint_set(kset: KeypointSet, path: str | Path, ds, obj_id: int, n_uv: int | None) -> None:
+    """Refuse a given keypoint set that the dataset `ds` (a bop_reader.Dataset) was not made with.
+
+    `n_uv`: the number of keypoints in the dataset's scene_kp.json (None when it has none)."""
+    from scene_server.generate.keypoints_file import canonical_sha256
+
+    actual = canonical_sha256(kset.names, kset.xyz)
+    if kset.sha256 != actual:
+        raise KeypointSetMismatch(
+            f"--keypoints {path}: its sha256 {kset.sha256[:16]}... is not the hash of its keypoints "
+            f"({actual[:16]}...): the file was edited or damaged"
+        )
+    references = []
+    own = ds.keypoints_path(obj_id)
+    if own is not None:
+        references.append((read_keypoint_set(own).sha256, str(own)))
+    manifest = ds.manifest or {}
+    objects = manifest.get("objects") or {}
+    identity_sha = (manifest.get("identity") or {}).get("keypoints_sha256")
+    if identity_sha and list(objects) == [str(obj_id)]:
+        references.append((identity_sha, f"{ds.root / 'manifest.json'} identity"))
+    for sha, where in references:
+        if sha != kset.sha256:
+            raise KeypointSetMismatch(
+                f"--keypoints {path} is keypoint set {kset.sha256[:16]}..., but the dataset was made with set "
+                f"{sha[:16]}... ({where}); pass that file, or leave --keypoints out"
+            )
+    if n_uv is not None and n_uv != len(kset.names):
+        raise KeypointSetMismatch(
+            f"--keypoints {path} has {len(kset.names)} keypoints, but the dataset's scene_kp.json has {n_uv}"
+        )
 
 
 def project(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -92,6 +140,11 @@ def index_dataset(
         raise ValueError(f"{root}: object {obj_id} is not annotated (objects {ids})")
     kpath = Path(keypoints) if keypoints else ds.keypoints_path(obj_id)
     kset = read_keypoint_set(kpath) if kpath else None
+    if keypoints and kset is not None:
+        n_uv = next(
+            (len(i.uv) for f in frames for i in f.instances if i.obj_id == obj_id and i.uv is not None), None
+        )
+        check_keypoint_set(kset, kpath, ds, obj_id, n_uv)
     refs: list[SampleRef] = []
     for f in frames:
         for inst in f.instances:
