@@ -1,5 +1,7 @@
 """One rank of the DDP test (run as a subprocess with torchrun's environment variables), or the
-single-process reference on the concatenated batches (--reference). Writes weights and batch indices."""
+single-process reference on the concatenated batches (--reference). Writes weights and batch indices.
+
+--tiny: the default suite's cheap variant (a 2-level, 8-feature hourglass at 32x32, 2 steps)."""
 
 from __future__ import annotations
 
@@ -19,12 +21,14 @@ from nn_server.heatmaps import HeatmapSpec  # noqa: E402
 from nn_server.trainer import InputConfig, TrainConfig, Trainer  # noqa: E402
 
 STEPS, PER_RANK, WORLD, N = 3, 2, 2, 8
+TINY_STEPS = 2
 
 
-def make_trainer(optimizer: str) -> Trainer:
+def make_trainer(optimizer: str, tiny: bool = False) -> Trainer:
+    size = {"features": 8, "depth": 2} if tiny else {"features": 16}
     return Trainer(
-        {"name": "hourglass", "num_keypoints": 4, "features": 16, "norm": "group", "dropout_p": 0.0},
-        InputConfig(64, 64),
+        {"name": "hourglass", "num_keypoints": 4, **size, "norm": "group", "dropout_p": 0.0},
+        InputConfig(32, 32) if tiny else InputConfig(64, 64),
         HeatmapSpec(4, 6.0),
         TrainConfig(
             augment=False,
@@ -37,26 +41,35 @@ def make_trainer(optimizer: str) -> Trainer:
     )
 
 
+def reference(opt: str, tiny: bool = False) -> tuple[dict, dict]:
+    """(initial, final) weights of one process trained on the ranks' batches concatenated, step by step."""
+    frames = synth_frames(N, seed=2)
+    t = make_trainer(opt, tiny)
+    init = {k: v.clone() for k, v in t.model.state_dict().items()}
+    shards = [D.StepSharder(N, PER_RANK, D.DistInfo(r, WORLD), seed=0) for r in range(WORLD)]
+    for s in range(TINY_STEPS if tiny else STEPS):
+        idx = [i for sh in shards for i in sh.indices(s)]
+        t.train_on([frames[i] for i in idx])
+    return init, t.model.state_dict()
+
+
 def main() -> None:
     torch.set_num_threads(1)
     out = Path(sys.argv[1])
     opt = sys.argv[2]
-    frames = synth_frames(N, seed=2)
+    tiny = "--tiny" in sys.argv
     if "--reference" in sys.argv:
-        t = make_trainer(opt)
-        torch.save({k: v.clone() for k, v in t.model.state_dict().items()}, out / f"init_{opt}.pt")
-        shards = [D.StepSharder(N, PER_RANK, D.DistInfo(r, WORLD), seed=0) for r in range(WORLD)]
-        for s in range(STEPS):
-            idx = [i for sh in shards for i in sh.indices(s)]
-            t.train_on([frames[i] for i in idx])
-        torch.save(t.model.state_dict(), out / f"reference_{opt}.pt")
+        init, final = reference(opt, tiny)
+        torch.save(init, out / f"init_{opt}.pt")
+        torch.save(final, out / f"reference_{opt}.pt")
         return
+    frames = synth_frames(N, seed=2)
     info = D.init_distributed("gloo")
-    t = make_trainer(opt)
+    t = make_trainer(opt, tiny)
     D.wrap_ddp(t, info)
     sharder = D.StepSharder(N, PER_RANK, info, seed=0)
     seen = []
-    for s in range(STEPS):
+    for s in range(TINY_STEPS if tiny else STEPS):
         idx = sharder.indices(s)
         seen.append(idx)
         t.train_on([frames[i] for i in idx])

@@ -37,7 +37,7 @@ def test_step_sharder_gives_ranks_disjoint_shards_covering_each_epoch():
     assert a.indices(0) == D.StepSharder(10, 5, D.DistInfo(0, 2), seed=3).indices(0)  # a function of the step
 
 
-def _launch(tmp_path, opt):
+def _launch(tmp_path, opt, extra=(), reference=True):
     base = {
         **os.environ,
         "MASTER_ADDR": "127.0.0.1",
@@ -48,12 +48,12 @@ def _launch(tmp_path, opt):
     }
     procs = [
         subprocess.Popen(
-            [sys.executable, str(WORKER), str(tmp_path), opt],
+            [sys.executable, str(WORKER), str(tmp_path), opt, *extra],
             env={**base, "RANK": str(r), "LOCAL_RANK": str(r)},
         )
         for r in range(2)
     ]
-    if opt == "sgd":
+    if opt == "sgd" and reference:
         procs.append(
             subprocess.Popen(
                 [sys.executable, str(WORKER), str(tmp_path), opt, "--reference"],
@@ -84,3 +84,21 @@ def test_two_gloo_ranks_match_each_other_and_a_single_process(tmp_path):
         assert torch.allclose(w0[k], wr[k], atol=1e-6, rtol=0), k
     moved = max(float((wr[k].float() - init[k].float()).abs().max()) for k in wr)
     assert moved > 1e-3  # the steps really changed the weights
+
+
+def test_two_gloo_ranks_of_a_tiny_net_average_gradients_like_one_process(tmp_path):
+    # The default suite's variant: 2 real gloo ranks, a tiny net, 2 SGD steps; the reference is computed here.
+    from nn_ddp_worker import reference
+
+    procs = _launch(tmp_path, "sgd", ["--tiny"], reference=False)
+    init, ref = reference("sgd", tiny=True)
+    for p in procs:
+        assert p.wait(timeout=120) == 0
+    s0, s1 = (json.loads((tmp_path / f"rank{r}_sgd.json").read_text()) for r in range(2))
+    assert len(s0) == 2 and all(not set(a) & set(b) for a, b in zip(s0, s1))  # different shards
+    w0, w1 = _load(tmp_path, "rank0_sgd.pt"), _load(tmp_path, "rank1_sgd.pt")
+    assert set(w0) == set(ref)
+    for k in ref:
+        assert torch.equal(w0[k], w1[k]), k
+        assert torch.allclose(w0[k], ref[k], atol=1e-6, rtol=0), k
+    assert max(float((ref[k].float() - init[k].float()).abs().max()) for k in ref) > 1e-3
