@@ -10,7 +10,7 @@ import sys
 
 from protocol import keyloc_version
 
-COMMANDS = ("seed", "annotate", "generate", "stream", "train", "predict", "evaluate", "score", "demo")
+COMMANDS = ("seed", "annotate", "generate", "pool", "stream", "train", "predict", "evaluate", "score", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

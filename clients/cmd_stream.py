@@ -1,8 +1,14 @@
-"""keyloc stream --mesh M --keypoints kp.json --out model.pt [--frames N | --minutes M] [--workers W]
+"""keyloc stream --mesh M --keypoints kp.json --out model.pt [--frames N | --minutes M]
+                [--scene EP [EP ...] | --workers W] [--nn EP] [--kind view|frame]
 
-Trains the NN service live from randomized renders (train_frame), with one live progress line, a checkpoint
-(every --save-every seconds and at the end) and a loss-curve PNG beside it. If model.pt exists, training resumes
-from it. Without --nn, an NN service is started on loopback for the run.
+Trains the NN service from what scene services render: each scene service asks the NN service for frame indices,
+renders them and sends them (the client renders nothing). --kind view (default) trains the two-stage estimator
+(localiser + crop keypoint network) on object views that the NN service composites onto new backgrounds;
+--kind frame trains a single network (--nn-config) on full randomized frames. With --scene the running scene
+services at those endpoints feed it (any number, on any hosts that can reach --nn); without it, --workers scene
+services are started on loopback. One live progress line, a checkpoint every --save-every seconds and at the
+end, and a loss-curve PNG beside it. If model.pt exists, training resumes from it. A scene service that dies is
+reported and the others go on; an NN service that dies ends the run within 10 s, saying how to resume.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ import sys
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "stream",
-        help="train live from the renderer (train_frame over the socket)",
+        help="train live from what the scene services render (lease, train_frame)",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -23,29 +29,40 @@ def add_parser(subparsers) -> None:
     p.add_argument("--keypoints", required=True)
     p.add_argument("--out", required=True, help="checkpoint path (resumed from if it exists)")
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--frames", type=int, help="frames to send")
-    g.add_argument("--minutes", type=float, help="minutes to stream")
-    p.add_argument("--workers", type=int, default=1, help="scene worker processes")
+    g.add_argument("--frames", type=int, help="frames to render and send")
+    g.add_argument("--minutes", type=float, help="training budget in minutes")
+    p.add_argument(
+        "--kind", choices=("view", "frame"), default="view", help="view: two-stage (default); frame"
+    )
+    p.add_argument("--workers", type=int, default=1, help="scene services to start when --scene is not given")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--units", choices=("auto", "m", "mm"), default="auto")
     p.add_argument("--config", default=None, help="JSON file with RandomizationConfig fields")
     p.add_argument("--backgrounds", default=None, help="folder of background photos")
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
-    p.add_argument("--mix", default=None, help="keyloc dataset whose frames are mixed into the stream")
+    p.add_argument("--mix", default=None, help="--kind frame: keyloc dataset whose frames are mixed in")
     p.add_argument("--mix-fraction", type=float, default=0.0, help="fraction of frames taken from --mix")
     p.add_argument(
         "--nn-config",
         default=None,
-        help="JSON file with the NN service's model_config, input, heatmap, train and stream settings "
-        "(used when the stream creates the model; see PROTOCOL.md (train_frame))",
+        help="--kind frame: JSON file with the single network's model_config, input, heatmap, train and stream "
+        "settings (PROTOCOL.md, load)",
+    )
+    p.add_argument(
+        "--two-stage",
+        default=None,
+        help="--kind view: JSON file with TwoStageConfig fields (docs/guide/nn.md)",
     )
     p.add_argument("--save-every", type=float, default=300.0, help="seconds between checkpoints")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument(
-        "--scene", default=None, help="unused (scene workers render in-process); accepted for symmetry"
-    )
+    p.add_argument("--scene", nargs="+", default=None, help="endpoints of running scene services")
     p.add_argument("--nn", default=None, help="nn_server endpoint (default: start one on loopback)")
+    p.add_argument(
+        "--nn-for-scene",
+        default=None,
+        help="the NN endpoint as the scene services reach it (default: --nn; e.g. tcp://trainer-host:5556)",
+    )
     p.set_defaults(func=run)
 
 
@@ -54,20 +71,21 @@ def run(args) -> int:
 
     set_thread_env()
     from clients.stream import StreamError, options_from_args, stream
-    from scene_server.control.generate import config_from_file
+    from scene_server.control.generate import GenerateError, config_from_file
 
     try:
         overrides = {"width": args.width, "height": args.height}
-        if args.backgrounds:
+        if args.backgrounds and args.kind == "frame":
             overrides.update(background_mode="mixed", background_dir=os.path.abspath(args.backgrounds))
         cfg = config_from_file(args.config, **overrides)
         summary = stream(options_from_args(args, cfg))
-    except (StreamError, ValueError, FileNotFoundError) as e:
+    except (StreamError, GenerateError, ValueError, FileNotFoundError) as e:
         print(f"keyloc stream: error: {e}", file=sys.stderr)
         return 3
     print(
         f"wrote {summary['out']} (checkpoint) and {summary['loss_png']} (loss curve); "
-        f"{summary['frames_sent']} frames sent at {summary['frames_per_s']:.2f} frames/s"
+        f"{summary['frames_sent']} frames from {len(summary['workers'])} scene service(s) "
+        f"at {summary['frames_per_s']:.2f} frames/s"
     )
     return 0
 

@@ -1,53 +1,31 @@
-"""Synchronous streaming training (the thesis's "realTime" mode, without its limits).
+"""`keyloc stream`: train the NN service from what scene services render (the thesis's "realTime" mode).
 
-Scene workers (processes, one Renderer each, torch never imported) render randomized frames and send each to
-the NN service with `train_frame`; the service trains from a replay ring on its own thread. In each worker a
-sender thread holds the frame in flight while the next one renders. When the service answers
-`accepted: false` (its intake queue is full), the worker waits `retry_after_ms` and sends the frame again.
-Several workers, or several `keyloc stream` runs, can feed one service.
+The client renders nothing itself. It
+1. reaches (or starts) one NN service and the scene services (`--scene EP [EP ...]`, or `--workers W` started
+   on loopback);
+2. makes the model on the NN service (`load`: a two-stage estimator by default, or a single network from
+   `train_args`; or the checkpoint at --out, to resume) and opens a stream on it (`train_start` with the job:
+   mesh path and sha256, keypoint set, randomization, seed, kind "view" or "frame");
+3. tells every scene service to feed the NN service (`feed`); each scene service then asks the NN service for
+   indices (`lease`), renders them and sends them (`train_frame`), with the NN service's back-pressure;
+4. watches: one live line (frames, steps, loss, which workers feed), a checkpoint every `save_every_s` and at the
+   end, the loss curve. A scene service that stops answering is reported and the stream goes on with the others
+   (its unsent indices go to them); when it answers again it is told to feed again (it rejoins). An NN service
+   that stops answering ends the run within `dead_after_s` with what to do: restart it and rerun the same
+   command, which resumes from the checkpoint.
 
-Frame `i` of a stream is `sample_frame(config, seed, i)`; worker w of W sends i = w, w + W, ... Optionally a
-fraction of the frames come from a saved keyloc dataset instead (`mix_dataset`, `mix_fraction`).
-
-The main process prints one live line (frames sent, frames/s, training steps/s, loss, fresh-sample fraction),
-saves a checkpoint every `save_every_s` and at the end, and writes a loss-curve PNG. If the NN service stops
-answering, or a worker dies, it says which side died and what to do; rerunning the same command resumes from the
-checkpoint (`load`) and the trainer refills its replay ring before it trains again.
+Scene services started elsewhere with `python -m scene_server --feed tcp://NN:5556` (docker compose's `scene`
+service, scaled with `--scale scene=N`) join the same stream without being named here.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import json
 import os
-import queue
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
-
-# the reply fields of train_frame (CONTRACTS.md): ok, accepted, retry_after_ms
-DEFAULT_RETRY_MS = 50
-
-
-@dataclass
-class StreamJob:
-    """What a scene worker needs (picklable)."""
-
-    mesh_path: str
-    units: str
-    keypoints_xyz: list
-    config: dict
-    seed: int
-    nn_endpoint: str
-    send_prior: bool = True
-    mix_dataset: str | None = None
-    mix_fraction: float = 0.0
-    image_encoding: str = "raw"  # "raw" (uint8 array) or "png"
-    timeout_s: float = 10.0
-    extra_args: dict = field(default_factory=dict)  # added to every train_frame (see train_frame_request)
 
 
 @dataclass
@@ -62,249 +40,28 @@ class StreamOptions:
     units: str = "auto"
     config: object = None  # RandomizationConfig
     nn: str | None = None  # endpoint; None = start one on loopback
+    scene: list[str] | None = None  # endpoints of running scene services; None = start `workers` of them
+    nn_for_scene: str | None = None  # the NN endpoint as the scene services reach it (default: nn)
+    kind: str = "view"  # "view": two-stage estimator on pool views; "frame": a single network on full frames
+    two_stage: dict = field(default_factory=dict)  # TwoStageConfig overrides (kind "view")
+    backgrounds: str | None = None  # background photos for the NN service's compositing (kind "view")
     send_prior: bool = True
-    mix_dataset: str | None = None
+    mix_dataset: str | None = None  # kind "frame": a saved dataset whose frames are mixed in
     mix_fraction: float = 0.0
     save_every_s: float = 300.0
     status_every_s: float = 1.0
     progress: bool = True
     loss_png: str | None = None
-    # added to every train_frame: model_config, input, heatmap, train, stream (used by the NN service when the
-    # frame creates its model), echo_target; keypoints_sha256 and keypoint_names are always sent
+    # kind "frame": the single network's model_config, input, heatmap, train, stream (PROTOCOL.md, load)
     train_args: dict = field(default_factory=dict)
-    keep_replies: bool = False  # summary["replies"]: every accepted train_frame result
-    dead_after_s: float = 30.0  # the NN service is declared dead after this long without an answer
+    dead_after_s: float = 10.0  # the NN service is declared dead after this long without an answer
+    ring_capacity: int = 2048
+    min_fill: int = 32
+    lease_timeout_s: float = 5.0
 
 
 class StreamError(RuntimeError):
-    """The stream stopped: the NN service or a scene worker died, or an input is invalid."""
-
-
-def train_frame_request(
-    frame_id: str,
-    K: np.ndarray,
-    uv: np.ndarray,
-    vis: np.ndarray,
-    image: np.ndarray,
-    prior_uv: np.ndarray | None = None,
-    prior_valid: np.ndarray | None = None,
-    encoding: str = "raw",
-    extra_args: dict | None = None,
-) -> tuple[dict, dict]:
-    """(args, buffers) of one train_frame request (PROTOCOL.md (train_frame)): frame_id, K, uv, vis in args;
-    the image as buffer "image" (a raw uint8 array, or PNG); prior_uv (float64 [K, 2]) and prior_valid
-    (bool [K]) as buffers. `extra_args` (model_config, input, train, stream, keypoints_sha256, keypoint_names,
-    echo_target) are added as they are."""
-    args = dict(extra_args or {})
-    args.update(
-        frame_id=frame_id,
-        K=np.asarray(K, np.float64).tolist(),
-        uv=np.asarray(uv, np.float64).tolist(),
-        vis=[int(v) for v in vis],
-    )
-    if encoding == "png":
-        from protocol.service import Image
-
-        buffers: dict = {"image": Image(np.ascontiguousarray(image), "png")}
-    else:
-        buffers = {"image": np.ascontiguousarray(image, dtype=np.uint8)}
-    if prior_uv is not None:
-        buffers["prior_uv"] = np.ascontiguousarray(prior_uv, dtype=np.float64)
-        buffers["prior_valid"] = np.ascontiguousarray(prior_valid, dtype=bool)
-    return args, buffers
-
-
-def send_frame(
-    client, args: dict, buffers: dict, stop: threading.Event | None = None, timeout_s: float = 10.0
-):
-    """Send until accepted. Returns (result, n_refusals, seconds waited). Raises ServiceTimeout/RemoteError."""
-    refused, waited = 0, 0.0
-    while True:
-        result, _ = client.call("train_frame", args, buffers, timeout_s=timeout_s)
-        if result.get("accepted", True):
-            return result, refused, waited
-        refused += 1
-        dt = max(1, int(result.get("retry_after_ms", DEFAULT_RETRY_MS))) / 1000.0
-        if stop is not None and stop.is_set():
-            return result, refused, waited
-        time.sleep(dt)
-        waited += dt
-
-
-# ---------------------------------------------------------------------------------------------------------
-# scene worker
-
-
-def _mix_source(job: StreamJob):
-    if not job.mix_dataset or job.mix_fraction <= 0:
-        return None
-    from scene_server.control.bop_reader import Dataset
-
-    ds = Dataset(job.mix_dataset)
-    frames = ds.frames()
-    if not frames:
-        raise StreamError(f"{job.mix_dataset}: no finished frames to mix in")
-    first = ds.frame(*frames[0])
-    if first.instances[0].uv is None:
-        raise StreamError(f"{job.mix_dataset}: no scene_kp.json (keypoint ground truth): cannot mix it in")
-    return ds, frames
-
-
-def _mixed_frame(job: StreamJob, mix, index: int):
-    """A saved frame for stream index `index`, or None (decided by the stream seed and index only)."""
-    if mix is None:
-        return None
-    rng = np.random.default_rng(np.random.SeedSequence([job.seed, index, 1]))
-    if rng.uniform() >= job.mix_fraction:
-        return None
-    ds, frames = mix
-    s, i = frames[int(rng.integers(len(frames)))]
-    f = ds.frame(s, i)
-    inst = f.instances[0]
-    prior = None
-    if job.send_prior and inst.prior_R is not None:
-        from scene_server.camera import project
-
-        kp = np.asarray(job.keypoints_xyz, np.float64)
-        puv, pz = project(kp, f.K, inst.prior_R, inst.prior_t)
-        img = ds.load_rgb(f)
-        h, w = img.shape[:2]
-        valid = (
-            (pz > 0)
-            & np.isfinite(puv).all(axis=1)
-            & (puv[:, 0] >= -0.5)
-            & (puv[:, 0] < w - 0.5)
-            & (puv[:, 1] >= -0.5)
-            & (puv[:, 1] < h - 0.5)
-        )
-        prior = (np.where(np.isfinite(puv), puv, 0.0), valid)
-        return f"mix:{s}:{i}:{index}", f.K, inst.uv, inst.vis, img, prior
-    return f"mix:{s}:{i}:{index}", f.K, inst.uv, inst.vis, ds.load_rgb(f), prior
-
-
-def stream_worker(wid: int, n_workers: int, job: StreamJob, stop, out_q, max_index: int | None) -> None:
-    """Render frames wid, wid + n_workers, ... and send them; report to out_q until `stop` is set."""
-    from scene_server.control.generate import set_thread_env
-
-    set_thread_env(overwrite=True)
-    try:
-        import cv2
-
-        cv2.setNumThreads(1)
-        from protocol.client import Client
-        from protocol.errors import RemoteError, ServiceTimeout
-        from scene_server.control.groundtruth import render_frame
-        from scene_server.control.randomize import RandomizationConfig, sample_frame
-        from scene_server.mesh import load_mesh
-        from scene_server.render import Renderer
-
-        cfg = RandomizationConfig.from_json(job.config)
-        mesh = load_mesh(job.mesh_path, job.units).mesh
-        kp = np.asarray(job.keypoints_xyz, np.float64)
-        renderer = Renderer(cfg.width, cfg.height)
-        mix = _mix_source(job)
-    except Exception as e:  # report start-up failures to the main process, which prints them
-        out_q.put(("error", wid, f"scene worker {wid} could not start: {type(e).__name__}: {e}"))
-        return
-
-    inflight: queue.Queue = queue.Queue(maxsize=1)
-    failed = threading.Event()
-
-    def sender() -> None:
-        client = Client(job.nn_endpoint, name=f"keyloc-stream-w{wid}")
-        try:
-            while True:
-                item = inflight.get()
-                if item is None:
-                    return
-                frame_id, args, buffers, t_render = item
-                t0 = time.monotonic()
-                try:
-                    result, refused, waited = send_frame(client, args, buffers, stop, job.timeout_s)
-                except ServiceTimeout as e:
-                    failed.set()
-                    out_q.put(("nn_dead", wid, str(e)))
-                    return
-                except RemoteError as e:
-                    failed.set()
-                    out_q.put(("error", wid, f"nn_server refused frame {frame_id}: {e}"))
-                    return
-                out_q.put(("sent", wid, frame_id, refused, waited, time.monotonic() - t0, t_render, result))
-        finally:
-            client.close()
-
-    th = threading.Thread(target=sender, name=f"sender-{wid}", daemon=True)
-    th.start()
-    index = wid
-    try:
-        while not stop.is_set() and not failed.is_set() and (max_index is None or index < max_index):
-            t0 = time.monotonic()
-            mixed = _mixed_frame(job, mix, index)
-            if mixed is not None:
-                frame_id, K, uv, vis, image, prior = mixed
-            else:
-                params = sample_frame(cfg, job.seed, index)
-                gt = render_frame(renderer, params, mesh, kp, background_dir=cfg.background_dir)
-                inst = gt.instances[0]
-                frame_id, K, uv, vis, image = f"{job.seed}:{index}", gt.K, inst.uv, inst.vis, gt.rgb
-                prior = (inst.prior_uv, inst.prior_valid) if job.send_prior else None
-            args, buffers = train_frame_request(
-                frame_id,
-                K,
-                uv,
-                vis,
-                image,
-                *(prior or (None, None)),
-                encoding=job.image_encoding,
-                extra_args=job.extra_args,
-            )
-            t_render = time.monotonic() - t0
-            # blocks while the previous frame is still in flight: at most one rendered frame waits
-            while not stop.is_set() and not failed.is_set():
-                try:
-                    inflight.put((frame_id, args, buffers, t_render), timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
-            index += n_workers
-    except Exception as e:
-        out_q.put(("error", wid, f"scene worker {wid} failed at frame {index}: {type(e).__name__}: {e}"))
-    finally:
-        while True:
-            try:
-                inflight.put(None, timeout=0.1)
-                break
-            except queue.Full:
-                if failed.is_set() or not th.is_alive():
-                    break
-        # a normal end lets the last frame arrive; a stop or a dead service does not wait for its retries
-        th.join(timeout=2.0 if stop.is_set() or failed.is_set() else job.timeout_s * 3 + 5)
-        renderer.close()
-        out_q.put(("done", wid))
-
-
-# ---------------------------------------------------------------------------------------------------------
-# main side
-
-
-def _fmt_status(sent, fps, st: dict | None, elapsed) -> str:
-    if st is None:
-        return f"stream: {sent} frames sent ({fps:.1f}/s) | trainer: no status yet | {elapsed:.0f} s"
-    steps = st.get("step", 0)
-    sps = st.get("steps_per_s")
-    loss = st.get("loss")
-    fresh = st.get("fresh_fraction")
-    ring = st.get("ring") or {}
-    parts = [
-        f"stream: {sent} frames sent ({fps:.1f}/s)",
-        f"{steps} steps ({sps:.2f}/s)" if isinstance(sps, int | float) else f"{steps} steps",
-        f"loss {loss:.4g}" if isinstance(loss, int | float) else "loss -",
-        f"fresh {fresh:.0%}" if isinstance(fresh, int | float) else "fresh -",
-    ]
-    if isinstance(ring, dict) and "size" in ring:
-        parts.append(f"ring {ring['size']}/{ring.get('capacity', '?')}")
-    parts.append(f"{elapsed:.0f} s")
-    return " | ".join(parts)
+    """The stream stopped: the NN service died, no scene service could feed it, or an input is invalid."""
 
 
 def plot_loss(history: list[tuple[int, float]], path: str | Path) -> Path:
@@ -331,9 +88,71 @@ def plot_loss(history: list[tuple[int, float]], path: str | Path) -> Path:
     return path
 
 
+def object_geometry(lm) -> dict:
+    """The model-frame geometry a two-stage model keeps (metres): diameter, bounding sphere, convex hull."""
+    from scene_server.control.pool import hull_vertices
+    from scene_server.convert.crop import bounding_sphere
+
+    c, r = bounding_sphere(lm.mesh.vertices)
+    return {
+        "diameter_m": float(lm.diameter),
+        "sphere_centre_m": [float(v) for v in c],
+        "sphere_radius_m": float(r),
+        "hull_m": hull_vertices(lm.mesh).tolist(),
+    }
+
+
+def two_stage_config(kp_json: dict, lm, overrides: dict | None = None, seed: int = 0) -> dict:
+    """load's `config` for a fresh two-stage model of this object and keypoint set."""
+    return {
+        "kind": "two_stage",
+        "keypoints": kp_json,
+        "object": object_geometry(lm),
+        "two_stage": dict(overrides or {}),
+        "seed": int(seed),
+    }
+
+
+def stream_job(opts: StreamOptions, lm, kp_json: dict, cfg) -> dict:
+    """What every scene service renders for this stream (PROTOCOL.md, train_start)."""
+    job = {
+        "kind": opts.kind,
+        "mesh": {"path": str(Path(opts.mesh).resolve()), "sha256": lm.sha256, "units": lm.units_chosen},
+        "keypoints": kp_json,
+        "keypoints_sha256": kp_json["sha256"],
+        "config": cfg.to_json(),
+        "seed": int(opts.seed),
+        "send_prior": bool(opts.send_prior),
+    }
+    if opts.kind == "frame" and opts.mix_dataset and opts.mix_fraction > 0:
+        job.update(mix_dataset=str(Path(opts.mix_dataset).resolve()), mix_fraction=float(opts.mix_fraction))
+    return job
+
+
+def _fmt_status(st: dict | None, elapsed: float, feeders: dict) -> str:
+    if st is None:
+        return f"stream: no status yet | {elapsed:.0f} s"
+    stream = st.get("stream") or {}
+    parts = [f"stream: {stream.get('received', 0)} frames"]
+    stages = st.get("stages")
+    if stages:
+        for name, s in stages.items():
+            loss = s.get("loss_ema")
+            parts.append(
+                f"{name} {s.get('step', 0)} steps" + (f" loss {loss:.3g}" if isinstance(loss, float) else "")
+            )
+    else:
+        loss = st.get("loss")
+        parts.append(f"{st.get('step', 0)} steps" + (f" loss {loss:.3g}" if isinstance(loss, float) else ""))
+    alive = sum(1 for f in feeders.values() if f["alive"])
+    parts.append(f"scene {alive}/{len(feeders)} feeding")
+    parts.append(f"{elapsed:.0f} s")
+    return " | ".join(parts)
+
+
 def stream(opts: StreamOptions) -> dict:
-    """Run a stream as configured; returns a summary dict. Raises StreamError when a side dies."""
-    from clients.services import services
+    """Run a stream as configured; returns a summary dict. Raises StreamError when it cannot go on."""
+    from clients.services import services, start
     from protocol.errors import ServiceTimeout
     from scene_server.control.generate import load_keypoints_file, set_thread_env
     from scene_server.control.randomize import RandomizationConfig, for_mesh
@@ -342,195 +161,233 @@ def stream(opts: StreamOptions) -> dict:
     set_thread_env()
     if opts.frames is None and opts.minutes is None:
         raise StreamError("give --frames or --minutes")
+    if opts.kind not in ("view", "frame"):
+        raise StreamError(f"kind must be 'view' or 'frame', got {opts.kind!r}")
     lm = load_mesh(opts.mesh, opts.units)
-    kp_json, kp_xyz = load_keypoints_file(opts.keypoints, lm)
+    kp_json, _ = load_keypoints_file(opts.keypoints, lm)
     cfg = for_mesh(opts.config or RandomizationConfig(), lm.mesh)
-    svc = services(nn=opts.nn, need=("nn",))
     try:
-        _scene_ep, nn_ep = svc.__enter__()
+        svc = services(nn=opts.nn, need=("nn",))
+        _scene, nn_ep = svc.__enter__()
     except ServiceTimeout as e:
         raise StreamError(f"the NN service at {opts.nn} does not answer ping ({e}); is it running?") from None
+    started = []
     try:
-        return _run(opts, nn_ep, kp_json, kp_xyz, cfg)
+        scene_eps = list(opts.scene or [])
+        if not scene_eps:
+            for _ in range(max(1, opts.workers)):
+                s = start("scene_server")
+                started.append(s)
+                scene_eps.append(s.endpoint)
+        return _run(opts, nn_ep, scene_eps, lm, kp_json, cfg)
     finally:
+        for s in started:
+            s.stop()
         svc.__exit__(None, None, None)
 
 
-def _run(opts: StreamOptions, nn_ep: str, kp_json: dict, kp_xyz: np.ndarray, cfg) -> dict:
-    """The stream proper, against a reachable NN service at nn_ep."""
+def _make_model(nn, opts: StreamOptions, out: Path, lm, kp_json: dict) -> bool:
+    """Load the checkpoint at out (resume; True) or a fresh model (False) on the NN service."""
+    if out.exists():
+        nn.call("load", {"path": str(out.resolve())}, wait_busy_s=60.0, timeout_s=120.0)
+        return True
+    if opts.kind == "view":
+        config = two_stage_config(kp_json, lm, opts.two_stage, opts.seed)
+    else:
+        ta = dict(opts.train_args)
+        mc = {**(ta.get("model_config") or {"name": "hourglass"}), "num_keypoints": len(kp_json["keypoints"])}
+        config = {k: ta[k] for k in ("input", "heatmap", "train") if k in ta}
+        config.update(
+            model_config=mc,
+            keypoints_sha256=kp_json["sha256"],
+            keypoint_names=[k["name"] for k in kp_json["keypoints"]],
+        )
+        if "stream" in ta:
+            config["stream"] = ta["stream"]
+    nn.call("load", {"config": config}, wait_busy_s=60.0, timeout_s=120.0)
+    return False
+
+
+def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dict, cfg) -> dict:
     from protocol.client import Client
     from protocol.errors import RemoteError, ServiceTimeout
 
     out = Path(opts.out)
     loss_png = Path(opts.loss_png) if opts.loss_png else out.with_suffix(".loss.png")
+    nn = Client(nn_ep, name="keyloc-stream")
+    summary: dict = {
+        "out": str(out),
+        "loss_png": str(loss_png),
+        "nn_endpoint": nn_ep,
+        "scene": list(scene_eps),
+    }
     history: list[tuple[int, float]] = []
-    summary: dict = {"out": str(out), "loss_png": str(loss_png), "nn_endpoint": nn_ep}
-    ctl = Client(nn_ep, name="keyloc-stream")
-    resumed = False
-    if out.exists():
-        load_args = {"path": str(out.resolve())}
-        for name in ("stream", "train"):
-            if isinstance(opts.train_args.get(name), dict):
-                load_args[name] = opts.train_args[name]
-        ctl.call("load", load_args, wait_busy_s=60.0)
-        resumed = True
-    extra = dict(opts.train_args)
-    extra.setdefault("keypoints_sha256", kp_json["sha256"])
-    extra.setdefault("keypoint_names", [k["name"] for k in kp_json["keypoints"]])
-    job = StreamJob(
-        mesh_path=str(opts.mesh),
-        units=opts.units,
-        keypoints_xyz=kp_xyz.tolist(),
-        config=cfg.to_json(),
-        seed=opts.seed,
-        nn_endpoint=nn_ep,
-        send_prior=opts.send_prior,
-        mix_dataset=opts.mix_dataset,
-        mix_fraction=opts.mix_fraction,
-        extra_args=extra,
-    )
-    ctx = mp.get_context("spawn")
-    stop = ctx.Event()
-    out_q = ctx.Queue()
-    procs = [
-        ctx.Process(
-            target=stream_worker,
-            args=(w, opts.workers, job, stop, out_q, opts.frames),
-            name=f"keyloc-scene-worker-{w}",
-            daemon=True,
+    events: list[str] = []
+
+    def say(msg: str) -> None:
+        events.append(msg)
+        if opts.progress:
+            sys.stderr.write("\r" + msg.ljust(100) + "\n")
+            sys.stderr.flush()
+
+    try:
+        resumed = _make_model(nn, opts, out, lm, kp_json)
+        start_args: dict = {
+            "source": "stream",
+            "job": stream_job(opts, lm, kp_json, cfg),
+            "ring_capacity": opts.ring_capacity,
+            "min_fill": opts.min_fill,
+            "lease_timeout_s": opts.lease_timeout_s,
+            "minutes": opts.minutes if opts.minutes is not None else 7 * 24 * 60,
+        }
+        if opts.frames is not None:
+            start_args["frames"] = int(opts.frames)
+        if opts.backgrounds and opts.kind == "view":
+            start_args["backgrounds"] = str(Path(opts.backgrounds).resolve())
+        nn.call("train_start", start_args, wait_busy_s=60.0, timeout_s=120.0)
+    except (RemoteError, ServiceTimeout) as e:
+        nn.close()
+        raise StreamError(f"the NN service at {nn_ep} could not start the stream: {e}") from None
+
+    feed_ep = opts.nn_for_scene or nn_ep
+    feeders = {
+        ep: {"client": Client(ep, name="keyloc-stream"), "alive": False, "ever": False} for ep in scene_eps
+    }
+
+    def feed(ep: str) -> bool:
+        f = feeders[ep]
+        try:
+            f["client"].call("feed", {"action": "start", "nn": feed_ep, "name": ep}, timeout_s=3.0, retries=1)
+        except (ServiceTimeout, RemoteError):
+            return False
+        if f["ever"] and not f["alive"]:
+            say(f"keyloc stream: the scene service at {ep} answers again and rejoins the stream")
+        f["alive"] = f["ever"] = True
+        return True
+
+    for ep in scene_eps:
+        if not feed(ep):
+            say(f"keyloc stream: the scene service at {ep} does not answer; going on without it")
+    if not any(f["alive"] for f in feeders.values()):
+        _close_all(nn, feeders)
+        raise StreamError(
+            f"none of the scene services {scene_eps} answers; start one (python -m scene_server)"
         )
-        for w in range(opts.workers)
-    ]
-    for p in procs:
-        p.start()
+
     t0 = time.monotonic()
     deadline = t0 + opts.minutes * 60.0 if opts.minutes is not None else None
-    sent = refused = 0
-    sent_times: list[float] = []
-    done: set[int] = set()
-    status = None
-    last_status = last_save = last_print = status_ok_at = t0
+    last_status = last_save = last_print = last_ping = nn_ok_at = t0
+    status: dict | None = None
     failure: str | None = None
-    fresh_frames = 0
-    replies: list[dict] = []
+    saved_step = None
     try:
         while True:
+            time.sleep(0.1)
             now = time.monotonic()
-            try:
-                msg = out_q.get(timeout=0.1)
-            except queue.Empty:
-                msg = None
-            if msg is not None:
-                kind = msg[0]
-                if kind == "sent":
-                    sent += 1
-                    refused += msg[3]
-                    sent_times.append(time.monotonic())
-                    if not str(msg[2]).startswith("mix:"):
-                        fresh_frames += 1
-                    if opts.keep_replies:
-                        replies.append(msg[7])
-                elif kind == "done":
-                    done.add(msg[1])
-                elif kind == "nn_dead":
-                    failure = (
-                        f"the NN service at {nn_ep} stopped answering ({msg[2]}). It died or hangs. "
-                        f"Restart it and rerun the same command: training resumes from {out} "
-                        f"(last saved {'at step ' + str(summary.get('saved_step')) if summary.get('saved_step') is not None else 'never in this run'})."
-                    )
-                    break
-                elif kind == "error":
-                    failure = msg[2]
-                    break
-            for w, p in enumerate(procs):
-                if w not in done and p.exitcode is not None and p.exitcode != 0:
-                    failure = (
-                        f"scene worker {w} (pid {p.pid}) died with exit code {p.exitcode}; the NN "
-                        f"service is unaffected. Rerun the command to continue."
-                    )
-            if failure:
-                break
-            if len(done) == len(procs):
-                break
-            if opts.frames is not None and sent >= opts.frames:
-                break
-            if deadline is not None and now >= deadline:
-                break
             if now - last_status >= opts.status_every_s:
                 last_status = now
                 try:
-                    status, _ = ctl.call("train_status", {}, timeout_s=5.0, retries=1)
-                    status_ok_at = time.monotonic()
-                except ServiceTimeout as e:
-                    # a busy service (building its model, a long save) may miss a poll; silence for
-                    # dead_after_s means it is gone (60 s before its first answer: the model may be building)
-                    limit = opts.dead_after_s if status is not None else max(opts.dead_after_s, 60.0)
-                    if time.monotonic() - status_ok_at > limit:
+                    status, _ = nn.call("train_status", {}, timeout_s=2.0, retries=1)
+                    nn_ok_at = time.monotonic()
+                except ServiceTimeout:
+                    if time.monotonic() - nn_ok_at > opts.dead_after_s:
                         failure = (
-                            f"the NN service at {nn_ep} has not answered train_status for "
-                            f"{limit:.0f} s ({e}). It died or hangs; restart it and rerun the "
-                            f"same command to resume from {out}."
+                            f"the NN service at {nn_ep} has not answered for {opts.dead_after_s:.0f} s: it died "
+                            f"or hangs. Restart it and rerun the same command: training resumes from {out} "
+                            f"({'last saved at step ' + str(saved_step) if saved_step is not None else 'not saved in this run'})."
                         )
                         break
-                if status is not None and isinstance(status.get("loss"), int | float):
-                    history.append((int(status.get("step", 0)), float(status["loss"])))
+                if status is not None:
+                    if isinstance(status.get("loss"), int | float):
+                        history.append((int(status.get("step", 0)), float(status["loss"])))
+                    if status.get("error"):
+                        failure = f"the NN service's training failed: {status['error']}"
+                        break
+                    stream_st = status.get("stream") or {}
+                    if opts.frames is not None and stream_st.get("received", 0) >= opts.frames:
+                        break
+                    if status.get("finished"):
+                        break
+            if now - last_ping >= 1.0:
+                last_ping = now
+                for ep, f in feeders.items():
+                    ok = True
+                    try:
+                        st, _ = f["client"].call("feed", {"action": "status"}, timeout_s=1.0, retries=1)
+                        ok = bool(st.get("feeding"))
+                    except (ServiceTimeout, RemoteError):
+                        ok = False
+                    if f["alive"] and not ok:
+                        f["alive"] = False
+                        n_alive = sum(1 for g in feeders.values() if g["alive"])
+                        say(
+                            f"keyloc stream: the scene service at {ep} stopped answering; the stream goes on with "
+                            f"{n_alive} other(s), which take over its unsent frames"
+                        )
+                    elif not f["alive"]:
+                        feed(ep)
+            if deadline is not None and now >= deadline and opts.kind == "frame":
+                break
             if now - last_save >= opts.save_every_s:
                 last_save = now
                 try:
-                    res, _ = ctl.call("save", {"path": str(out.resolve())}, wait_busy_s=60.0)
+                    res, _ = nn.call("save", {"path": str(out.resolve())}, wait_busy_s=60.0)
+                    saved_step = res.get("step")
                 except (ServiceTimeout, RemoteError) as e:
                     failure = f"the NN service at {nn_ep} could not save {out}: {e}"
                     break
-                summary["saved_step"] = res.get("step")
             if opts.progress and now - last_print >= 0.5:
                 last_print = now
-                recent = [t for t in sent_times if t > now - 10.0]
-                fps = len(recent) / min(10.0, max(now - t0, 1e-6))
-                sys.stderr.write("\r" + _fmt_status(sent, fps, status, now - t0).ljust(100))
+                sys.stderr.write("\r" + _fmt_status(status, now - t0, feeders).ljust(100))
                 sys.stderr.flush()
     finally:
-        stop.set()
-        for p in procs:
-            p.join(timeout=30 if failure is None else 3)
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-                p.join(timeout=5)
         if opts.progress:
             sys.stderr.write("\n")
     elapsed = time.monotonic() - t0
-    summary.update(
-        frames_sent=sent,
-        refusals=refused,
-        seconds=elapsed,
-        resumed=resumed,
-        frames_per_s=sent / elapsed if elapsed > 0 else 0.0,
-        fresh_frames=fresh_frames,
-        workers=opts.workers,
-    )
+    for f in feeders.values():
+        try:
+            f["client"].call("feed", {"action": "stop"}, timeout_s=2.0, retries=1)
+        except (ServiceTimeout, RemoteError):
+            pass
     if failure:
-        ctl.close()
+        _close_all(nn, feeders)
         raise StreamError(failure)
     try:
-        status, _ = ctl.call("train_status", {}, timeout_s=5.0)
-        if isinstance(status.get("loss"), int | float):
-            history.append((int(status.get("step", 0)), float(status["loss"])))
-        res, _ = ctl.call("save", {"path": str(out.resolve())}, wait_busy_s=120.0)
+        nn.call("train_stop", {}, timeout_s=30.0)
+        status, _ = nn.call("train_status", {}, timeout_s=5.0)
+        res, _ = nn.call("save", {"path": str(out.resolve())}, wait_busy_s=120.0, timeout_s=120.0)
     except (ServiceTimeout, RemoteError) as e:
+        _close_all(nn, feeders)
         raise StreamError(f"the NN service at {nn_ep} could not save the checkpoint: {e}") from e
-    finally:
-        ctl.close()
-    summary.update(status=status, saved=res, history=history, replies=replies)
+    _close_all(nn, feeders)
+    stream_st = (status or {}).get("stream") or {}
+    summary.update(
+        frames_sent=int(stream_st.get("received", 0)),
+        seconds=elapsed,
+        resumed=resumed,
+        frames_per_s=stream_st.get("received", 0) / elapsed if elapsed > 0 else 0.0,
+        workers=stream_st.get("workers", {}),
+        reassigned=stream_st.get("reassigned", 0),
+        events=events,
+        status=status,
+        saved=res,
+        history=history,
+    )
     plot_loss(history, loss_png)
     return summary
 
 
-def options_from_args(args, config) -> StreamOptions:
-    import json
+def _close_all(nn, feeders: dict) -> None:
+    nn.close()
+    for f in feeders.values():
+        f["client"].close()
 
+
+def options_from_args(args, config) -> StreamOptions:
     train_args = json.loads(Path(args.nn_config).read_text()) if getattr(args, "nn_config", None) else {}
     if not isinstance(train_args, dict):
         raise StreamError(f"{args.nn_config}: must hold a JSON object")
+    two_stage = json.loads(Path(args.two_stage).read_text()) if getattr(args, "two_stage", None) else {}
     return StreamOptions(
         mesh=args.mesh,
         keypoints=args.keypoints,
@@ -542,6 +399,11 @@ def options_from_args(args, config) -> StreamOptions:
         units=args.units,
         config=config,
         nn=args.nn,
+        scene=args.scene,
+        nn_for_scene=getattr(args, "nn_for_scene", None),
+        kind=args.kind,
+        two_stage=two_stage,
+        backgrounds=args.backgrounds,
         mix_dataset=args.mix,
         mix_fraction=args.mix_fraction,
         save_every_s=args.save_every,
@@ -550,4 +412,4 @@ def options_from_args(args, config) -> StreamOptions:
     )
 
 
-__all__ = ["StreamOptions", "StreamError", "stream", "train_frame_request", "send_frame", "plot_loss"]
+__all__ = ["StreamOptions", "StreamError", "stream", "plot_loss", "two_stage_config", "object_geometry"]

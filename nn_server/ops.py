@@ -1,10 +1,12 @@
-"""The NN service's ops (train_frame, train_status, predict, save, load): thin adapters over Trainer/OnlineTrainer.
+"""The NN service's ops (train_frame, train_status, predict, save, load, train_start, train_stop, lease): thin
+adapters over Trainer/OnlineTrainer (one full-image or crop network trained from frames) and, for the two-stage
+estimator, nn_server/ops_two_stage.py.
 
-Configuration has no op of its own (the op list is fixed): a model is created either by `load` with
-`args.config` (a fresh model), by `load` with `args.path` (a checkpoint), or implicitly by the first
-`train_frame`, which may carry `model_config`, `input`, `heatmap`, `train`, `stream`, `keypoints_sha256` and
-`keypoint_names` (defaults: the default hourglass for len(uv) keypoints at 256x256 full-image input).
-Field reference: PROTOCOL.md.
+A model is created by `load` with `args.config` (a fresh model; `"kind": "two_stage"` for the two-stage
+estimator), by `load` with `args.path` (a checkpoint of either kind), or, for a single network only, implicitly
+by the first `train_frame`, which may carry `model_config`, `input`, `heatmap`, `train`, `stream`,
+`keypoints_sha256` and `keypoint_names` (defaults: the default hourglass for len(uv) keypoints at 256x256
+full-image input). The service holds one model at a time. Field reference: PROTOCOL.md.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from protocol.errors import OpError
 
 from . import checkpoint as C
 from . import heatmaps as hm
+from . import ops_two_stage as TS2
 from .nets.common import config_from_dict, config_to_dict
 from .online import OnlineTrainer, StreamConfig
 from .trainer import InputConfig, Sample, TrainConfig, Trainer, plot_curve, scale_offset, write_history
@@ -154,6 +157,13 @@ def _image(buffers: dict) -> np.ndarray:
 
 
 def handle_train_frame(args: dict, buffers: dict) -> tuple[dict, dict]:
+    kind = V.get_str(args, "kind", "frame", choices=("frame", "view"))
+    if kind == "view" or TS2.TS.model is not None:
+        if kind != "view":
+            raise _bad(
+                "kind", "the two-stage model trains from views (kind 'view') or from a pool (train_start)"
+            )
+        return TS2.handle_train_view(args, buffers)
     frame_id = args.get("frame_id")
     if isinstance(frame_id, bool) or not isinstance(frame_id, str | int):
         raise _bad("frame_id", "is required (a string or an integer, unique per frame)")
@@ -190,6 +200,8 @@ def handle_train_frame(args: dict, buffers: dict) -> tuple[dict, dict]:
         image.copy(), uv, vis, prior_uv, prior_valid, box, f"{type(frame_id).__name__}:{frame_id}"
     )
     res = online.submit(sample)
+    if res.get("accepted") and not res.get("duplicate"):
+        TS2.frame_arrived(args)
     res.update({"frame_id": frame_id, "step": online.trainer.step_count, "ring": len(online.ring)})
     if V.get_bool(args, "echo_target", False):
         res["target_uv"] = _target_uv(online.trainer, sample)
@@ -212,12 +224,35 @@ def _target_uv(t: Trainer, s: Sample) -> list:
 
 
 def handle_train_status(args: dict, buffers: dict) -> tuple[dict, dict]:
+    if TS2.TS.model is not None:
+        st = TS2.status_fields()
+        if st is None:
+            return {
+                "model": TS2.model_info(TS2.TS.model),
+                "training": False,
+                "step": TS2.TS.model.kp.step_count,
+            }, {}
+        return st, {}
     online = STATE.online
     if online is None:
         return {"model": None, "training": False, "step": 0}, {}
     st = online.status()
     st["model"] = _model_info(online.trainer)
+    stream = TS2.stream_status()
+    if stream is not None:
+        st["stream"] = stream
     return st, {}
+
+
+def handle_train_start(args: dict, buffers: dict) -> tuple[dict, dict]:
+    if TS2.TS.model is not None:
+        return TS2.handle_train_start(args, buffers)
+    online = STATE.require()
+    if V.get_str(args, "source", choices=("pool", "stream")) != "stream":
+        raise _bad(
+            "source", "a single network trains from frames: source 'stream' (pools train two-stage models)"
+        )
+    return TS2.open_frame_stream(args, online.trainer.keypoints_sha256)
 
 
 def _model_info(t: Trainer) -> dict:
@@ -246,6 +281,8 @@ MC_DEFAULT_T = 20
 
 
 def handle_predict(args: dict, buffers: dict) -> tuple[dict, dict]:
+    if TS2.TS.model is not None:
+        return TS2.handle_predict(args, buffers)
     t_start = time.perf_counter()
     online = STATE.require()
     tr = online.trainer
@@ -337,10 +374,17 @@ def handle_predict(args: dict, buffers: dict) -> tuple[dict, dict]:
 
 
 def handle_save(args: dict, buffers: dict) -> tuple[dict, dict]:
-    online = STATE.require()
     path = Path(V.get_str(args, "path"))
     if path.suffix == ".tmp":
         raise _bad("path", "must not end in .tmp (used for the atomic write)")
+    if TS2.TS.model is not None:
+        m = TS2.TS.model
+        try:
+            written = TS2.TS.session.save(path) if TS2.TS.session is not None else m.save(path)
+        except OSError as e:
+            raise _bad("path", f"cannot write {path}: {e}") from None
+        return {"path": str(written), "step": m.kp.step_count, "bytes": written.stat().st_size}, {}
+    online = STATE.require()
     try:
         written = online.trainer.save(path)
     except OSError as e:
@@ -359,6 +403,25 @@ def handle_load(args: dict, buffers: dict) -> tuple[dict, dict]:
     if (cfg is None) == (path is None):
         raise _bad("path", "give exactly one of path (a checkpoint) or config (a fresh model)")
     stream = _dict_arg(args, "stream")
+    if cfg is not None and cfg.get("kind") == "two_stage":
+        model = TS2.model_from_config(cfg)
+        _replace_with_two_stage(model)
+        return {"loaded": True, "source": "config", "model": TS2.model_info(model)}, {}
+    if cfg is None:
+        path = V.get_str(args, "path")
+        try:
+            ck = C.load_checkpoint(path)
+        except C.CheckpointError as e:
+            raise _bad("path", str(e)) from None
+        from .two_stage import TwoStage, is_two_stage
+
+        if is_two_stage(ck):
+            try:
+                model = TwoStage.from_checkpoint(ck)
+            except (ValueError, TypeError, KeyError, RuntimeError, C.CheckpointError) as e:
+                raise _bad("path", f"{path}: checkpoint does not build a two-stage model: {e}") from None
+            _replace_with_two_stage(model)
+            return {"loaded": True, "source": str(path), "model": TS2.model_info(model)}, {}
     if cfg is not None:
         if "num_keypoints" not in (cfg.get("model_config") or {}):
             raise _bad("config", "config.model_config.num_keypoints is required")
@@ -376,11 +439,23 @@ def handle_load(args: dict, buffers: dict) -> tuple[dict, dict]:
             sc = StreamConfig(**(stream or {}))
         except (ValueError, TypeError) as e:
             raise _bad("stream", str(e)) from None
+    TS2.TS.set_model(None)
     STATE.replace(OnlineTrainer(t, sc))
     return {"loaded": True, "source": "config" if cfg is not None else str(path), "model": _model_info(t)}, {}
 
 
+def _replace_with_two_stage(model) -> None:
+    """The service holds one model: a two-stage model replaces (and stops) a single network and vice versa."""
+    with STATE.lock:
+        old, STATE.online = STATE.online, None
+    if old is not None:
+        old.stop()
+    TS2.TS.set_model(model)
+
+
 def info_extra() -> dict:
+    if TS2.TS.model is not None:
+        return {"model": TS2.model_info(TS2.TS.model), "uses_priors": TS2.TS.model.kp.model.uses_priors}
     online = STATE.online
     if online is None:
         return {"model": None, "uses_priors": None}
@@ -394,6 +469,7 @@ def _shutdown() -> None:
     online = STATE.online
     if online is not None:
         online.stop(timeout=20.0)
+    TS2.TS.set_model(None)
 
 
 def register(svc) -> None:
@@ -403,3 +479,6 @@ def register(svc) -> None:
     svc.register("predict", handle_predict, idempotent=True, long=True)
     svc.register("save", handle_save, idempotent=True, long=True)
     svc.register("load", handle_load, idempotent=True, long=True)
+    svc.register("train_start", handle_train_start, idempotent=True, long=True)
+    svc.register("train_stop", TS2.handle_train_stop, idempotent=True, long=False)
+    svc.register("lease", TS2.handle_lease, idempotent=False, long=False)

@@ -80,10 +80,14 @@ class InputConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     lr: float = 2.5e-4
-    optimizer: str = "adam"  # "adam" (the thesis) | "sgd" (momentum 0.9)
+    optimizer: str = "adam"  # "adam" (the thesis) | "adamw" (decoupled weight decay) | "sgd" (momentum 0.9)
     weight_decay: float = 0.0
-    schedule: str = "constant"  # "constant" | "cosine" | "step"
+    # "constant" | "cosine" (over total_steps) | "step" | "cosine_time": warm-up over the first warmup_frac of the
+    # wall-clock budget, then a cosine to min_lr_ratio, following Trainer.progress (the fraction of the budget
+    # used, set by the training loop), so that a run always ends at the end of its schedule within --minutes
+    schedule: str = "constant"
     warmup_steps: int = 0
+    warmup_frac: float = 0.0
     total_steps: int = 10000  # cosine horizon
     step_every: int = 5000  # "step": multiply lr by gamma every step_every steps
     gamma: float = 0.1
@@ -104,10 +108,12 @@ class TrainConfig:
     hetero_weight: float = 1.0  # weight of part 2's heteroscedastic NLL when the model has a logvar head
 
     def __post_init__(self) -> None:
-        if self.optimizer not in ("adam", "sgd"):
-            raise ValueError("optimizer must be adam or sgd")
-        if self.schedule not in ("constant", "cosine", "step"):
-            raise ValueError("schedule must be constant, cosine or step")
+        if self.optimizer not in ("adam", "adamw", "sgd"):
+            raise ValueError("optimizer must be adam, adamw or sgd")
+        if self.schedule not in ("constant", "cosine", "step", "cosine_time"):
+            raise ValueError("schedule must be constant, cosine, step or cosine_time")
+        if not 0.0 <= self.warmup_frac < 1.0:
+            raise ValueError("warmup_frac must lie in [0, 1)")
         for name in ("bf16", "channels_last"):
             if getattr(self, name) not in ("auto", "on", "off"):
                 raise ValueError(f"{name} must be auto, on or off")
@@ -167,8 +173,16 @@ def bf16_supported(device: torch.device, cpu_flags: str | None = None) -> bool:
         return False
 
 
-def lr_factor(cfg: TrainConfig, step: int) -> float:
-    """Multiplier of the base lr at `step` (0-based): linear warmup, then constant / cosine / step decay."""
+def lr_factor(cfg: TrainConfig, step: int, progress: float = 0.0) -> float:
+    """Multiplier of the base lr at `step` (0-based): linear warmup, then constant / cosine / step decay.
+    "cosine_time" follows `progress` (fraction of the wall-clock budget used) instead of the step:
+    warm-up to 1 over [0, warmup_frac), then min + (1 - min) (1 + cos(pi p')) / 2 with p' the rest's fraction."""
+    if cfg.schedule == "cosine_time":
+        p = min(1.0, max(0.0, progress))
+        if cfg.warmup_frac > 0 and p < cfg.warmup_frac:
+            return max(p / cfg.warmup_frac, 1e-3)
+        q = (p - cfg.warmup_frac) / max(1e-9, 1.0 - cfg.warmup_frac)
+        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * q))
     if cfg.warmup_steps and step < cfg.warmup_steps:
         return (step + 1) / cfg.warmup_steps
     if cfg.schedule == "cosine":
@@ -237,11 +251,18 @@ class Trainer:
         self.train_module: torch.nn.Module = self.model  # DistributedDataParallel(model) under torchrun
         if tc.optimizer == "adam":
             self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        elif tc.optimizer == "adamw":
+            self.optimizer = torch.optim.AdamW(
+                self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay
+            )
         else:
             self.optimizer = torch.optim.SGD(
                 self.model.parameters(), lr=tc.lr, momentum=0.9, weight_decay=tc.weight_decay
             )
         self.step_count = 0
+        self.progress = (
+            0.0  # fraction of the wall-clock budget used ("cosine_time"), set by the training loop
+        )
         self.calibration: dict = {}
         self.metrics: dict = {}
         self.lock = threading.RLock()
@@ -356,6 +377,10 @@ class Trainer:
 
     def loss(self, out: dict, batch: dict) -> torch.Tensor:
         kind = self.model.loss_kind
+        if kind == "centernet":
+            from .nets.centernet import centernet_loss
+
+            return centernet_loss(out, batch, self.model.config)
         uv, valid = batch["uv"], batch["valid"]
         h, w = self.input_hw
         if kind == "coord_mse":
@@ -395,7 +420,7 @@ class Trainer:
         """One optimisation step on a batch from make_batch; returns {"loss", "lr", "grad_norm", "step"}."""
         with self.lock:
             self.model.train()
-            lr = self.train_cfg.lr * lr_factor(self.train_cfg, self.step_count)
+            lr = self.train_cfg.lr * lr_factor(self.train_cfg, self.step_count, self.progress)
             for g in self.optimizer.param_groups:
                 g["lr"] = lr
             with self._autocast():

@@ -32,12 +32,18 @@ OPS: dict[str, OpInfo] = {
     "seed": OpInfo("scene_server", True, 300.0, long=True),
     "solve_pnp": OpInfo("scene_server", True, 5.0),
     "score": OpInfo("scene_server", True, 60.0, long=True),  # IoU/VSD cost up to 0.4 s per estimate
+    "render_pool": OpInfo("scene_server", True, 600.0, long=True),  # a shard of 64 views: about 1 s
+    "feed": OpInfo("scene_server", True, 5.0),
     # nn_server
     "train_frame": OpInfo("nn_server", True, 5.0),
     "train_status": OpInfo("nn_server", True, 2.0),
     "predict": OpInfo("nn_server", True, 10.0, long=True),
     "save": OpInfo("nn_server", True, 60.0, long=True),
     "load": OpInfo("nn_server", True, 60.0, long=True),
+    "train_start": OpInfo("nn_server", True, 60.0, long=True),  # reads a pool, decodes background photos
+    "train_stop": OpInfo("nn_server", True, 10.0),
+    # not idempotent: every call hands out new indices (a lost reply's lease expires and its indices return)
+    "lease": OpInfo("nn_server", False, 5.0),
 }
 
 

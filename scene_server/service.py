@@ -1,32 +1,34 @@
 """The scene service: Unity's role in the thesis. It owns meshes and rendering, and serves the three flows' ops:
-Generate (load_mesh, render, raycast, project, seed), Control (renders for datasets and streams) and Convert
-(solve_pnp, score)."""
+Generate (load_mesh, render, raycast, project, seed), Control (render_pool, feed: the renders that training
+consumes) and Convert (solve_pnp, score).
+
+`KEYLOC_FEED=tcp://HOST:PORT` makes the service feed that NN service from its start (the feed op with action
+"start"): how docker compose's scaled `scene` services join a stream without being named by the client.
+"""
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
+import os
 
 from protocol import keyloc_version
 from protocol.service import Service
 
+from .control import ops as control_ops
+from .convert import pnp_ops, score_ops
+from .generate import ops as generate_ops
 from .state import SceneState
 
 DEFAULT_BIND = "tcp://127.0.0.1:5555"
 # Each flow registers its ops from its own module, in data-flow order.
-OP_MODULES = (
-    "scene_server.generate.ops",
-    "scene_server.control.ops",
-    "scene_server.convert.pnp_ops",
-    "scene_server.convert.score_ops",
-)
+OP_MODULES = (generate_ops, control_ops, pnp_ops, score_ops)
 
 
 def build_service() -> Service:
     state = SceneState()
     svc = Service("scene_server", keyloc_version(), info_extra=lambda: {"meshes": sorted(state.meshes)})
-    for name in OP_MODULES:
-        if importlib.util.find_spec(name) is None:
-            continue  # a flow without ops of its own
-        importlib.import_module(name).register(svc, state)
+    for module in OP_MODULES:
+        module.register(svc, state)
+    feed = os.environ.get("KEYLOC_FEED")
+    if feed:
+        control_ops.start_feeder(state, feed, os.environ.get("KEYLOC_FEED_NAME") or None)
     return svc

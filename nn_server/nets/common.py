@@ -137,6 +137,8 @@ _MODULE_OF = {
     "resnet_reg": "resnet_reg",
     "roked": "roked",
     "dream": "dream",
+    "cropnet": "cropnet",
+    "centernet": "centernet",
 }
 
 

@@ -218,3 +218,38 @@ def to_crop_frame(
     uv = (np.asarray(uv_img, dtype=np.float64) - off + 0.5) * s - 0.5
     cov = np.asarray(cov_img, dtype=np.float64) * np.outer(s, s)
     return uv, cov
+
+
+def softmax_mixture(logits: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (cells) and covariance (input px**2) of the mixture of the t spatial softmaxes of a keypoint.
+
+    logits [t, K, h, w] from a network trained with a spatial softmax (the "ce_l1" loss). Pass i's distribution
+    p_i = softmax(logits_i) over the cell centres has mean mu_i and covariance S_i; the mixture of the t passes
+    (MC dropout's predictive distribution) has mean mu = mean_i mu_i and covariance
+        Sigma = mean_i S_i + mean_i (mu_i - mu)(mu_i - mu)^T          (law of total variance),
+    returned as s**2 Sigma + (s**2 / 12) I in input px**2 (the floor: a location known to the nearest cell).
+    Returns (mu [K, 2] cells, Sigma [K, 2, 2] px**2).
+    """
+    z = np.asarray(logits, np.float64)
+    t, k, h, w = z.shape
+    z = z.reshape(t, k, -1)
+    z = z - z.max(axis=-1, keepdims=True)
+    p = np.exp(z)
+    p /= p.sum(axis=-1, keepdims=True)
+    p = p.reshape(t, k, h, w)
+    px = p.sum(axis=2)  # [t, K, w]
+    py = p.sum(axis=3)  # [t, K, h]
+    xs = np.arange(w, dtype=np.float64)
+    ys = np.arange(h, dtype=np.float64)
+    mx = px @ xs
+    my = py @ ys
+    exx = px @ (xs * xs) - mx * mx
+    eyy = py @ (ys * ys) - my * my
+    exy = np.einsum("tkhw,h,w->tk", p, ys, xs) - mx * my
+    mu_i = np.stack([mx, my], axis=-1)  # [t, K, 2]
+    mu = mu_i.mean(axis=0)
+    within = np.stack([np.stack([exx, exy], -1), np.stack([exy, eyy], -1)], -2).mean(axis=0)
+    d = mu_i - mu[None]
+    between = np.einsum("tki,tkj->kij", d, d) / t
+    cov = (within + between) * float(stride) ** 2 + quantisation_floor(stride)[None]
+    return mu, cov

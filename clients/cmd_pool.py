@@ -1,0 +1,214 @@
+"""keyloc pool --mesh M --keypoints kp.json -n N --out POOL [--seed S] [--workers W | --scene EP [EP ...]]
+
+Renders a view pool (scene_server/control/pool_format.py): N object-only views with exact ground truth, which
+training composites onto new backgrounds again and again (render once, composite many). The scene services do
+the rendering (`render_pool`, one shard of 64 views per call); with --scene, the running services at those
+endpoints share the shards (they must all see --out, e.g. on a shared folder), otherwise --workers services are
+started on loopback (one per core is right: each renders with one thread). A killed run resumes when the same
+command is run again, and gives the same bytes as an unbroken one; a larger -n extends the pool.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+SHARDS_PER_CALL = 2
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "pool",
+        help="render a view pool (object-only views with ground truth) through the scene services",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--mesh", required=True, help="CAD model (.obj .ply .glb .gltf .stl)")
+    p.add_argument("--keypoints", required=True, help="keypoint-set file (keyloc.keypoints JSON)")
+    p.add_argument("-n", type=int, required=True, help="number of views")
+    p.add_argument("--out", required=True, help="pool folder (created; resumed if it holds this pool)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--units", choices=("auto", "m", "mm"), default="auto", help="mesh units")
+    p.add_argument("--config", default=None, help="JSON file with RandomizationConfig fields")
+    p.add_argument("--width", type=int, default=None)
+    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--workers", type=int, default=2, help="scene services to start (default 2)")
+    p.add_argument("--scene", nargs="+", default=None, help="endpoints of running scene services")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+class PoolRenderError(RuntimeError):
+    """The pool cannot be rendered as asked."""
+
+
+def render_pool(
+    mesh: str,
+    keypoints: str,
+    n: int,
+    out: str,
+    *,
+    seed: int = 0,
+    config=None,
+    units: str = "auto",
+    workers: int = 2,
+    scene: list[str] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Render (or resume, or extend) the pool through scene services; returns a summary dict."""
+    from clients.services import start
+    from protocol.client import Client
+    from protocol.errors import RemoteError, ServiceTimeout
+    from scene_server.control.generate import load_keypoints_file
+    from scene_server.control.pool import pending_shards
+    from scene_server.control.pool_format import PoolError, read_manifest
+    from scene_server.control.randomize import RandomizationConfig, for_mesh
+    from scene_server.mesh import load_mesh
+
+    if n < 1:
+        raise PoolRenderError("-n must be >= 1")
+    lm = load_mesh(mesh, units)
+    kp_json, _ = load_keypoints_file(keypoints, lm)
+    cfg = for_mesh(config or RandomizationConfig(), lm.mesh)
+    out_p = Path(out).resolve()
+    if out_p.exists() and not out_p.is_dir():
+        raise PoolRenderError(f"--out {out}: exists and is not a folder")
+    if (out_p / "manifest.json").exists():
+        try:
+            old = read_manifest(out_p)
+        except PoolError as e:
+            raise PoolRenderError(str(e)) from None
+        n = max(n, int(old.get("n_views", 0)))
+    pending = pending_shards(out_p, n)
+    args_base = {
+        "keypoints": kp_json,
+        "config": cfg.to_json(),
+        "seed": int(seed),
+        "out": str(out_p),
+        "n_views": int(n),
+    }
+    started = []
+    t0 = time.monotonic()
+    done_views = 0
+    errors: list[str] = []
+    try:
+        eps = list(scene or [])
+        if not eps:
+            for _ in range(max(1, workers)):
+                s = start("scene_server")
+                started.append(s)
+                eps.append(s.endpoint)
+        work: queue.Queue = queue.Queue()
+        for i in range(0, len(pending), SHARDS_PER_CALL):
+            work.put(pending[i : i + SHARDS_PER_CALL])
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(pending), unit="shard", desc="pool", file=sys.stderr, dynamic_ncols=True)
+        lock = threading.Lock()
+
+        def serve(ep: str) -> None:
+            nonlocal done_views
+            c = Client(ep, name="keyloc-pool")
+            try:
+                res, _ = c.call(
+                    "load_mesh", {"path": str(Path(mesh).resolve()), "units": lm.units_chosen}, timeout_s=120
+                )
+                while True:
+                    try:
+                        shards = work.get_nowait()
+                    except queue.Empty:
+                        return
+                    try:
+                        r, _ = c.call(
+                            "render_pool",
+                            {**args_base, "mesh_id": res["mesh_id"], "shards": shards},
+                            timeout_s=600,
+                            wait_busy_s=600,
+                        )
+                    except ServiceTimeout as e:
+                        work.put(shards)  # another service takes them
+                        with lock:
+                            errors.append(f"the scene service at {ep} stopped answering ({e})")
+                        return
+                    with lock:
+                        done_views += r["views"]
+                        if bar is not None:
+                            bar.update(len(shards))
+            except RemoteError as e:
+                with lock:
+                    errors.append(f"{ep}: {e}")
+            finally:
+                c.close()
+
+        threads = [threading.Thread(target=serve, args=(ep,), daemon=True) for ep in eps]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        if bar is not None:
+            bar.close()
+    finally:
+        for s in started:
+            s.stop()
+    left = pending_shards(out_p, n)
+    if left:
+        raise PoolRenderError(
+            f"{len(left)} shard(s) not rendered: {'; '.join(errors) or 'no scene service finished them'}; "
+            "rerun the command to resume"
+        )
+    elapsed = time.monotonic() - t0
+    return {
+        "out": str(out_p),
+        "n_views": n,
+        "rendered": done_views,
+        "resumed_from": n - done_views,
+        "seconds": elapsed,
+        "views_per_s": done_views / elapsed if elapsed > 0 and done_views else 0.0,
+        "services": len(started) or len(scene or []),
+    }
+
+
+def run(args) -> int:
+    from scene_server.control.generate import GenerateError, config_from_file
+
+    try:
+        cfg = config_from_file(args.config, width=args.width, height=args.height)
+        summary = render_pool(
+            args.mesh,
+            args.keypoints,
+            args.n,
+            args.out,
+            seed=args.seed,
+            config=cfg,
+            units=args.units,
+            workers=args.workers,
+            scene=args.scene,
+            progress=not args.no_progress,
+        )
+    except (PoolRenderError, GenerateError, ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"keyloc pool: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: summary[k] for k in ("out", "n_views", "rendered", "views_per_s")}))
+    print(
+        f"wrote a pool of {summary['n_views']} views to {summary['out']} "
+        f"({summary['rendered']} rendered now at {summary['views_per_s']:.1f} views/s)"
+    )
+    return 0
+
+
+def main(argv=None) -> int:
+    """`python -m clients.cmd_pool ...` = `keyloc pool ...`."""
+    from clients.cli import main as keyloc_main
+
+    return keyloc_main(["pool", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

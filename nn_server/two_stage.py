@@ -1,0 +1,581 @@
+"""The two-stage estimator: a localiser finds the object in the whole image, a keypoint network reads a crop
+around it. Both are nn_server Trainers (nn_server/trainer.py) with their own optimiser; this module holds the
+rules that join them and the data that trains them.
+
+Crop rule (one function, composite.crop_affine_for_box, for training and inference): a square of side
+`side_scale` (1.25) times the larger side of the object's amodal box, about the box centre, resized to
+`crop_size` (128). In training the box is the ground truth, its side scaled by a log-uniform factor in
+`scale_jitter` (0.85-1.15) and its centre shifted by up to `shift_jitter` (10 %) of the side: what an imperfect
+localiser gives. At inference the box comes from the localiser (or the caller, or the box of a first pose:
+`refine`), never from ground truth.
+
+Localiser: nn_server.nets.centernet on the image resized to 160x120 (augment.resize_affine). Its target is the
+amodal box's centre and size. A few training frames hold no object (`negative_p`), so its peak score says when
+the object is absent.
+
+Keypoints: the crop network's spatial softmax per keypoint, decoded by `decoder` ("dark", "local", "softargmax";
+chosen on a validation split), with MC dropout (t passes of the network's head, nn_server.uncertainty) and the
+covariance of the mixture of the t softmaxes (uncertainty/covariance.softmax_mixture), times a calibrated scale.
+
+Training data are pool views (scene_server/control/pool_format.py) composited by nn_server/composite.py: each
+draw gives a new background, new clutter and a new crop jitter.
+
+Checkpoint: one `keyloc.ckpt` v1 file, the keypoint stage's checkpoint (so every v1 reader still finds a
+keypoint network in it), with two more fields: "localizer" (the localiser stage's checkpoint dict) and
+"two_stage" (TwoStageConfig, the object geometry, training time used). docs/formats.md describes it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import augment as G
+from . import checkpoint as C
+from . import composite as CP
+from .heatmaps import HeatmapSpec
+from .trainer import InputConfig, TrainConfig, Trainer
+
+KIND = "two_stage"
+DECODERS = ("dark", "local", "softargmax")
+
+
+def _tuples(d: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+@dataclass(frozen=True)
+class TwoStageConfig:
+    """Everything of the estimator that is not a weight (stored in the checkpoint's "two_stage" field)."""
+
+    keypoint_model: dict = field(default_factory=lambda: {"name": "cropnet"})
+    localizer_model: dict = field(default_factory=lambda: {"name": "centernet"})
+    crop_size: int = 128
+    side_scale: float = 1.25
+    scale_jitter: tuple[float, float] = (0.85, 1.15)
+    shift_jitter: float = 0.10
+    localizer_hw: tuple[int, int] = (120, 160)
+    sigma_cells: float = 1.25  # keypoint target Gaussian, in heatmap cells
+    decoder: str = "dark"
+    negative_p: float = 0.03  # localiser frames without the object
+    min_score: float = 0.3  # localiser peak below this: "not found"
+    composite: dict = field(default_factory=dict)  # CompositeConfig fields
+    keypoint_train: dict = field(default_factory=dict)  # TrainConfig overrides
+    localizer_train: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {DECODERS}, got {self.decoder!r}")
+        if self.crop_size < 16 or self.crop_size % 4:
+            raise ValueError("crop_size must be a multiple of 4, >= 16")
+        if not 1.0 <= self.side_scale <= 3.0:
+            raise ValueError("side_scale must lie in [1, 3]")
+        CP.CompositeConfig.from_dict(self.composite)
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> TwoStageConfig:
+        d = dict(d or {})
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown TwoStageConfig fields {sorted(unknown)}")
+        return cls(**_tuples(d))
+
+
+DEFAULT_KEYPOINT_TRAIN = {
+    "optimizer": "adamw",
+    "lr": 1.5e-3,
+    "weight_decay": 1e-4,
+    "batch_size": 16,
+    "grad_clip": 5.0,
+    "schedule": "cosine_time",
+    "warmup_frac": 0.04,
+    "min_lr_ratio": 0.01,
+    "channels_last": "on",
+    "augment": False,  # the composites are the augmentation
+}
+DEFAULT_LOCALIZER_TRAIN = {**DEFAULT_KEYPOINT_TRAIN, "lr": 2e-3}
+
+
+@dataclass
+class ObjectGeometry:
+    """Model-frame geometry the estimator needs at inference (metres)."""
+
+    diameter_m: float
+    sphere_centre_m: list[float]
+    sphere_radius_m: float
+    hull_m: list[list[float]]  # convex hull vertices: the box of a pose (refine) is their projection's box
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def box_from_centre_size(u: float, v: float, w: float, h: float) -> np.ndarray:
+    """The (x_min, y_min, x_max, y_max) pixel-centre box whose pixel extents (x_max - x_min + 1) are w, h."""
+    return np.array([u - (w - 1) / 2.0, v - (h - 1) / 2.0, u + (w - 1) / 2.0, v + (h - 1) / 2.0])
+
+
+def box_from_pose(hull_m: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray | None:
+    """The amodal box of the object at pose (R, t): the box of its convex hull's projected vertices (the
+    silhouette's extremes lie at hull vertices); None when a vertex is behind the camera."""
+    X = np.asarray(hull_m, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
+    if not np.all(X[:, 2] > 1e-6):
+        return None
+    uv = X @ np.asarray(K, np.float64).T
+    uv = uv[:, :2] / uv[:, 2:3]
+    return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+
+
+# ------------------------------------------------------------------------------------------------- decoding
+
+
+def decode_softmax(logits: np.ndarray, stride: int, decoder: str) -> tuple[np.ndarray, np.ndarray]:
+    """(uv [..., 2] input px, score [...]) from softmax logits [..., h, w].
+
+    dark: Newton step on the log-probability (= the logits up to a constant) about the argmax, as heatmaps.decode;
+    local: the softmax-weighted mean over the 5x5 cells about the argmax; softargmax: over the whole map.
+    score: the probability mass in the 3x3 cells about the argmax (1 for a sharp peak, small for a diffuse map).
+    """
+    from .heatmaps import decode, heatmap_to_image
+
+    z = np.asarray(logits, np.float64)
+    lead, (h, w) = z.shape[:-2], z.shape[-2:]
+    flat = z.reshape(-1, h, w)
+    flat = flat - flat.max(axis=(1, 2), keepdims=True)
+    p = np.exp(flat)
+    p /= p.sum(axis=(1, 2), keepdims=True)
+    n = flat.shape[0]
+    idx = p.reshape(n, -1).argmax(axis=1)
+    my, mx = np.divmod(idx, w)
+    padded = np.pad(p, ((0, 0), (2, 2), (2, 2)))
+    win5 = np.stack([padded[i, my[i] : my[i] + 5, mx[i] : mx[i] + 5] for i in range(n)])
+    score = win5[:, 1:4, 1:4].sum(axis=(1, 2))
+    if decoder == "dark":
+        uv, _ = decode(p, stride, "dark")
+        uv = uv.reshape(n, 2)
+    elif decoder == "local":
+        oy, ox = np.mgrid[-2:3, -2:3]
+        m = win5.sum(axis=(1, 2))
+        xy = np.stack([mx + (win5 * ox).sum(axis=(1, 2)) / m, my + (win5 * oy).sum(axis=(1, 2)) / m], axis=1)
+        uv = heatmap_to_image(xy, stride)
+    else:
+        xs, ys = np.arange(w), np.arange(h)
+        xy = np.stack([(p.sum(axis=1) * xs).sum(axis=1), (p.sum(axis=2) * ys).sum(axis=1)], axis=1)
+        uv = heatmap_to_image(xy, stride)
+    return uv.reshape(*lead, 2), score.reshape(lead)
+
+
+# ------------------------------------------------------------------------------------------------- model
+
+
+def _images_to_tensor(trainer: Trainer, images: np.ndarray) -> torch.Tensor:
+    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
+    x = x.to(trainer.device)
+    return x.contiguous(memory_format=torch.channels_last) if trainer.channels_last else x.contiguous()
+
+
+class TwoStage:
+    """The localiser and the keypoint network with the rules that join them (module doc)."""
+
+    def __init__(
+        self,
+        config: TwoStageConfig,
+        keypoint_names: list[str],
+        keypoints_sha256: str,
+        keypoints_xyz: np.ndarray,
+        geometry: ObjectGeometry,
+        seed: int = 0,
+        keypoints: Trainer | None = None,
+        localizer: Trainer | None = None,
+    ) -> None:
+        self.config = config
+        self.geometry = geometry
+        self.keypoints_xyz = np.asarray(keypoints_xyz, np.float64).reshape(-1, 3)
+        self.composite_cfg = CP.CompositeConfig.from_dict(config.composite)
+        k = len(keypoint_names)
+        if keypoints is None:
+            mc = {**config.keypoint_model, "num_keypoints": k}
+            from .nets.common import build_model
+
+            stride = build_model(mc).stride
+            keypoints = Trainer(
+                mc,
+                InputConfig(config.crop_size, config.crop_size, "crop", (config.side_scale - 1.0) / 2.0),
+                HeatmapSpec(stride, config.sigma_cells * stride, "dark"),
+                TrainConfig.from_dict({**DEFAULT_KEYPOINT_TRAIN, "seed": seed, **config.keypoint_train}),
+                keypoints_sha256,
+                list(keypoint_names),
+            )
+        if localizer is None:
+            h, w = config.localizer_hw
+            localizer = Trainer(
+                dict(config.localizer_model),
+                InputConfig(h, w, "full"),
+                HeatmapSpec(4, 4.0, "argmax"),
+                TrainConfig.from_dict(
+                    {**DEFAULT_LOCALIZER_TRAIN, "seed": seed + 1, **config.localizer_train}
+                ),
+                keypoints_sha256,
+                ["object"],
+            )
+        self.kp = keypoints
+        self.loc = localizer
+        self.elapsed_s = {"keypoints": 0.0, "localizer": 0.0}
+        self.budget_s: float | None = None
+
+    @property
+    def keypoint_names(self) -> list[str]:
+        return list(self.kp.keypoint_names)
+
+    @property
+    def keypoints_sha256(self) -> str:
+        return self.kp.keypoints_sha256
+
+    @property
+    def crop_hw(self) -> tuple[int, int]:
+        return self.config.crop_size, self.config.crop_size
+
+    # --------------------------------------------------------------------------------------------- data
+
+    def keypoint_sample(
+        self, view, rng: np.random.Generator, backdrops: CP.Backdrops, others=None
+    ) -> CP.Composite:
+        A = CP.crop_affine_for_box(
+            view.box,
+            self.crop_hw,
+            self.config.side_scale,
+            rng,
+            self.config.scale_jitter,
+            self.config.shift_jitter,
+        )
+        return CP.composite(view, A, self.crop_hw, rng, backdrops, self.composite_cfg, others)
+
+    def keypoint_batch(
+        self, views: list, rng: np.random.Generator, backdrops: CP.Backdrops, others=None
+    ) -> dict:
+        comps = [self.keypoint_sample(v, rng, backdrops, others) for v in views]
+        t = self.kp
+        uv = np.stack([c.uv for c in comps])
+        valid = np.stack([np.isin(c.vis, t.train_cfg.target_vis) for c in comps])
+        return {
+            "x": _images_to_tensor(t, np.stack([c.image for c in comps])),
+            "uv": torch.from_numpy(uv).to(t.device),
+            "valid": torch.from_numpy(valid).to(t.device),
+        }
+
+    def localizer_affine(self, image_size: tuple[int, int]) -> np.ndarray:
+        w, h = image_size
+        return G.resize_affine((h, w), self.config.localizer_hw)
+
+    def localizer_sample(self, view, rng: np.random.Generator, backdrops: CP.Backdrops, others=None):
+        """(image, centre [2], size [2], present) in localiser input px; a negative frame has no object."""
+        A = self.localizer_affine(view.image_size)
+        if rng.uniform() < self.config.negative_p:
+            img = backdrops.background(rng, self.config.localizer_hw, self.composite_cfg.photo_p)
+            return np.ascontiguousarray(img), np.zeros(2), np.ones(2), False
+        c = CP.composite(view, A, self.config.localizer_hw, rng, backdrops, self.composite_cfg, others)
+        centre = np.array([(c.box[0] + c.box[2]) / 2.0, (c.box[1] + c.box[3]) / 2.0])
+        size = np.array([c.box[2] - c.box[0] + A[0, 0], c.box[3] - c.box[1] + A[1, 1]])
+        return c.image, centre, size, True
+
+    def localizer_batch(
+        self, views: list, rng: np.random.Generator, backdrops: CP.Backdrops, others=None
+    ) -> dict:
+        items = [self.localizer_sample(v, rng, backdrops, others) for v in views]
+        t = self.loc
+        dev = t.device
+        return {
+            "x": _images_to_tensor(t, np.stack([i[0] for i in items])),
+            "centre": torch.tensor(np.stack([i[1] for i in items]), dtype=torch.float32, device=dev),
+            "size": torch.tensor(np.stack([i[2] for i in items]), dtype=torch.float32, device=dev),
+            "present": torch.tensor([i[3] for i in items], dtype=torch.bool, device=dev),
+        }
+
+    # --------------------------------------------------------------------------------------------- inference
+
+    def localize(self, image: np.ndarray, top_k: int = 5) -> list[dict]:
+        """Detections in the image, best first: {"score", "box" (x_min, y_min, x_max, y_max), "centre", "size"}."""
+        from .nets.centernet import decode_centres
+
+        h, w = image.shape[:2]
+        A = self.localizer_affine((w, h))
+        x = _images_to_tensor(self.loc, G.warp(image, A, self.config.localizer_hw)[None])
+        out = self.loc.forward_eval(x, bf16=False)
+        dets = []
+        for s, u, v, bw, bh, _cls in decode_centres(out, top_k)[0]:
+            cu = (u - A[0, 2]) / A[0, 0]
+            cv_ = (v - A[1, 2]) / A[1, 1]
+            fw, fh = bw / A[0, 0], bh / A[1, 1]
+            dets.append(
+                {
+                    "score": s,
+                    "box": box_from_centre_size(cu, cv_, fw, fh),
+                    "centre": [cu, cv_],
+                    "size": [fw, fh],
+                }
+            )
+        return dets
+
+    def crop(self, image: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(crop uint8 [S, S, 3], A full px -> crop px) by the crop rule (no jitter)."""
+        A = CP.crop_affine_for_box(box, self.crop_hw, self.config.side_scale)
+        return G.warp(image, A, self.crop_hw), A
+
+    def keypoints_in_crop(
+        self, crop: np.ndarray, t: int = 20, seed: int = 0, decoder: str | None = None, chunk: int = 1
+    ) -> dict:
+        """MC-dropout keypoints of one crop: {"uv" [K, 2] crop px, "cov" [K, 2, 2] crop px^2 (uncalibrated),
+        "score" [K], "logits" [t, K, h, w]}."""
+        from .uncertainty.covariance import softmax_mixture
+        from .uncertainty.mc_dropout import deterministic_forward, mc_forward
+
+        tr = self.kp
+        x = _images_to_tensor(tr, crop[None])
+        with tr.lock:
+            out = deterministic_forward(tr.model, x) if t == 1 else mc_forward(tr.model, x, t, seed, chunk)
+        logits = out.heatmaps[:, 0].numpy()  # [t, K, h, w]
+        dec = decoder or self.config.decoder
+        uv_t, score_t = decode_softmax(logits, tr.heatmap.stride, dec)  # [t, K, 2], [t, K]
+        _, cov = softmax_mixture(logits, tr.heatmap.stride)
+        return {"uv": uv_t.mean(axis=0), "cov": cov, "score": score_t.mean(axis=0), "logits": logits}
+
+    def predict(
+        self,
+        image: np.ndarray,
+        box: np.ndarray | None = None,
+        t: int = 20,
+        seed: int = 0,
+        decoder: str | None = None,
+        calibrated: bool = True,
+    ) -> dict:
+        """Keypoints in image px with covariances (image px^2) for one image: the caller's box, else the
+        localiser's best detection. {"found", "reason", "box", "box_source", "localizer_score", "uv", "cov",
+        "score", "timing_ms"}; found is False (and uv None) when the localiser's best score is below min_score."""
+        t0 = time.perf_counter()
+        loc_score = None
+        source = "caller"
+        if box is None:
+            dets = self.localize(image, top_k=1)
+            loc_score = dets[0]["score"] if dets else 0.0
+            if not dets or loc_score < self.config.min_score:
+                return {
+                    "found": False,
+                    "reason": f"the localiser's best score {loc_score:.3f} is below {self.config.min_score} "
+                    "(object absent, or not recognisable)",
+                    "box": None,
+                    "box_source": "localizer",
+                    "localizer_score": loc_score,
+                    "timing_ms": {"localizer": 1e3 * (time.perf_counter() - t0)},
+                }
+            box = dets[0]["box"]
+            source = "localizer"
+        t1 = time.perf_counter()
+        crop, A = self.crop(image, np.asarray(box, np.float64))
+        r = self.keypoints_in_crop(crop, t, seed, decoder)
+        Ainv = G.invert(A)
+        uv = G.apply_affine(Ainv, r["uv"])
+        D = Ainv[:, :2]
+        cov = np.einsum("ij,kjl,ml->kim", D, r["cov"], D)
+        scale = 1.0
+        if calibrated and self.kp.calibration.get("scales", {}).get("softmax"):
+            scale = float(self.kp.calibration["scales"]["softmax"])
+        t2 = time.perf_counter()
+        return {
+            "found": True,
+            "reason": None,
+            "box": [float(v) for v in box],
+            "box_source": source,
+            "localizer_score": loc_score,
+            "uv": uv,
+            "cov": cov * scale,
+            "cov_scale": scale,
+            "score": r["score"],
+            "timing_ms": {"localizer": 1e3 * (t1 - t0), "keypoints": 1e3 * (t2 - t1)},
+        }
+
+    # --------------------------------------------------------------------------------------------- checkpoint
+
+    def checkpoint(self) -> dict:
+        ck = self.kp.checkpoint()
+        ck["localizer"] = self.loc.checkpoint()
+        ck["two_stage"] = {
+            "kind": KIND,
+            "config": self.config.to_dict(),
+            "geometry": self.geometry.to_dict(),
+            "keypoints_xyz": self.keypoints_xyz.tolist(),
+            "elapsed_s": dict(self.elapsed_s),
+            "budget_s": self.budget_s,
+        }
+        return ck
+
+    def save(self, path: str | Path) -> Path:
+        with self.kp.lock, self.loc.lock:
+            return C.save_checkpoint(path, self.checkpoint())
+
+    @classmethod
+    def from_checkpoint(cls, ck: dict | str | Path, train_overrides: dict | None = None) -> TwoStage:
+        if not isinstance(ck, dict):
+            ck = C.load_checkpoint(ck)
+        ts = ck.get("two_stage")
+        if not isinstance(ts, dict) or ts.get("kind") != KIND or "localizer" not in ck:
+            raise C.CheckpointError("not a two-stage checkpoint (no 'two_stage' and 'localizer' fields)")
+        kp_ck = {k: v for k, v in ck.items() if k not in ("localizer", "two_stage")}
+        kp = Trainer.from_checkpoint(kp_ck, (train_overrides or {}).get("keypoints"))
+        loc = Trainer.from_checkpoint(ck["localizer"], (train_overrides or {}).get("localizer"))
+        g = ts["geometry"]
+        model = cls(
+            TwoStageConfig.from_dict(ts["config"]),
+            kp.keypoint_names,
+            kp.keypoints_sha256,
+            np.asarray(ts["keypoints_xyz"], np.float64),
+            ObjectGeometry(
+                float(g["diameter_m"]), list(g["sphere_centre_m"]), float(g["sphere_radius_m"]), g["hull_m"]
+            ),
+            keypoints=kp,
+            localizer=loc,
+        )
+        model.elapsed_s = {k: float(v) for k, v in (ts.get("elapsed_s") or {}).items()}
+        model.budget_s = ts.get("budget_s")
+        return model
+
+
+def is_two_stage(ck: dict) -> bool:
+    ts = ck.get("two_stage")
+    return isinstance(ts, dict) and ts.get("kind") == KIND
+
+
+# ------------------------------------------------------------------------------------------------- training
+
+
+class StageLoop:
+    """One stage's training: a producer thread composites batches into a small queue, a trainer thread steps.
+
+    The learning rate follows the fraction of the wall-clock budget this stage has used ("cosine_time"), so the
+    schedule ends when the budget does. `data_wait_s` counts the time the trainer waited for a batch.
+    """
+
+    def __init__(self, name: str, trainer: Trainer, make_batch, budget_s: float, elapsed_s: float = 0.0,
+                 queue_size: int = 3, on_step=None) -> None:  # fmt: skip
+        import queue
+
+        self.name = name
+        self.trainer = trainer
+        self.make_batch = make_batch
+        self.budget_s = float(budget_s)
+        self.elapsed_s = float(elapsed_s)
+        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.stop_event = threading.Event()
+        self.data_wait_s = 0.0
+        self.step_s = 0.0
+        self.steps = 0
+        self.loss_ema: float | None = None
+        self.history: list[tuple[int, float, float, float]] = []  # (step, seconds, loss, lr)
+        self.error: str | None = None
+        self.on_step = on_step
+        self._threads: list[threading.Thread] = []
+
+    def done(self) -> bool:
+        return self.elapsed_s >= self.budget_s or self.stop_event.is_set()
+
+    def _produce(self) -> None:
+        import queue
+
+        seed = int(self.trainer.np_rng.integers(0, 2**31 - 1))
+        rng = np.random.default_rng(seed)
+        while not self.done():
+            try:
+                batch = self.make_batch(rng)
+            except Exception as e:  # a bad view or source: report it, do not spin
+                self.error = f"{self.name} data: {type(e).__name__}: {e}"
+                self.stop_event.set()
+                return
+            if batch is None:  # the source has nothing yet (a stream still filling)
+                time.sleep(0.05)
+                continue
+            while not self.done():
+                try:
+                    self.queue.put(batch, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+
+    def _train(self) -> None:
+        import queue
+
+        t_last = time.perf_counter()
+        while not self.done():
+            t0 = time.perf_counter()
+            try:
+                batch = self.queue.get(timeout=0.1)
+            except queue.Empty:
+                t1 = time.perf_counter()
+                if self.steps:  # waiting before the first batch is start-up, not a data stall
+                    self.data_wait_s += t1 - t0
+                    self.elapsed_s += t1 - t_last
+                t_last = t1
+                continue
+            t1 = time.perf_counter()
+            if self.steps:
+                self.data_wait_s += t1 - t0
+            try:
+                self.trainer.progress = min(1.0, self.elapsed_s / max(self.budget_s, 1e-9))
+                r = self.trainer.step(batch)
+            except Exception as e:
+                self.error = f"{self.name} step: {type(e).__name__}: {e}"
+                self.stop_event.set()
+                return
+            t2 = time.perf_counter()
+            self.step_s += t2 - t1
+            self.elapsed_s += t2 - t_last
+            t_last = t2
+            self.steps += 1
+            self.loss_ema = r["loss"] if self.loss_ema is None else 0.95 * self.loss_ema + 0.05 * r["loss"]
+            if self.steps == 1 or self.steps % 10 == 0:
+                self.history.append((r["step"], self.elapsed_s, r["loss"], r["lr"]))
+            if self.on_step is not None:
+                self.on_step(self)
+
+    def start(self) -> None:
+        for fn, tag in ((self._produce, "data"), (self._train, "train")):
+            th = threading.Thread(target=fn, name=f"keyloc-{self.name}-{tag}", daemon=True)
+            th.start()
+            self._threads.append(th)
+
+    def stop(self, timeout: float = 30.0) -> None:
+        self.stop_event.set()
+        for th in self._threads:
+            th.join(timeout)
+        self._threads = []
+
+    def join(self, timeout: float | None = None) -> None:
+        for th in self._threads:
+            th.join(timeout)
+
+    def running(self) -> bool:
+        return any(th.is_alive() for th in self._threads)
+
+    def status(self) -> dict:
+        return {
+            "step": self.trainer.step_count,
+            "steps_this_session": self.steps,
+            "elapsed_s": self.elapsed_s,
+            "budget_s": self.budget_s,
+            "progress": min(1.0, self.elapsed_s / max(self.budget_s, 1e-9)),
+            "loss": self.trainer.last_loss if math.isfinite(self.trainer.last_loss) else None,
+            "loss_ema": self.loss_ema,
+            "lr": self.history[-1][3] if self.history else None,
+            "steps_per_s": self.steps / self.step_s if self.step_s > 0 else None,
+            "data_wait_s": self.data_wait_s,
+            "data_wait_fraction": self.data_wait_s / max(self.data_wait_s + self.step_s, 1e-9),
+            "running": self.running(),
+            "error": self.error,
+        }

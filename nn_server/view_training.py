@@ -1,0 +1,348 @@
+"""Training the two-stage estimator from views: where the views come from, and the streaming bookkeeping.
+
+Sources (both hand out scene_server.control.pool_format.PoolView objects):
+- PoolViews: a pool on disk, read lazily (PNG patches memory-mapped, decoded on use, a small LRU of decoded
+  views);
+- RingViews: views streamed by scene services (train_frame with kind "view"), a bounded ring; each frame id is
+  taken once (a resent frame is acknowledged, not added again).
+
+Streaming (the thesis's Unity -> Python direction): scene services ask this service for work with `lease`, render
+the leased view indices and send them with `train_frame`. The LeaseTable owns the index space of the stream:
+  - a lease hands out the next `n` indices (indices returned by an expired lease first);
+  - an index is done when its frame arrives; a lease whose worker sends nothing for `lease_timeout_s` expires,
+    and its indices that never arrived go back to the queue, so a killed scene service loses no index and no
+    index is added twice;
+  - per worker it records the last contact, so train_status names a worker that went silent.
+
+TwoStageSession runs one StageLoop per stage (two threads each: compositing and training) over one source for
+a wall-clock budget, and checkpoints on request.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import composite as CP
+from .two_stage import StageLoop, TwoStage
+
+DEFAULT_LEASE = 8
+LEASE_TIMEOUT_S = 10.0
+
+
+class PoolViews:
+    """Views of a pool on disk (scene_server.control.pool_format.Pool), with an LRU of decoded views."""
+
+    def __init__(self, path: str, keypoints_sha256: str | None = None, cache: int = 512) -> None:
+        from scene_server.control.pool_format import Pool
+
+        self.pool = Pool(path, keypoints_sha256=keypoints_sha256)
+        if len(self.pool) == 0:
+            from scene_server.control.pool_format import PoolError
+
+            raise PoolError(f"{path}: the pool holds no finished view yet")
+        self._cache: OrderedDict[int, object] = OrderedDict()
+        self._size = cache
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self.pool)
+
+    def get(self, i: int):
+        with self._lock:
+            v = self._cache.get(i)
+            if v is not None:
+                self._cache.move_to_end(i)
+                return v
+        v = self.pool.view(i)
+        with self._lock:
+            self._cache[i] = v
+            while len(self._cache) > self._size:
+                self._cache.popitem(last=False)
+        return v
+
+    def sample(self, rng: np.random.Generator, n: int) -> list | None:
+        return [self.get(int(i)) for i in rng.integers(0, len(self.pool), n)]
+
+    def stats(self) -> dict:
+        return {
+            "kind": "pool",
+            "path": str(self.pool.root),
+            "views": len(self.pool),
+            "bytes": self.pool.nbytes(),
+        }
+
+
+class RingViews:
+    """Streamed views in a bounded ring; sampling waits (returns None) until `min_fill` views arrived.
+
+    Back-pressure: a view is fresh until a batch first uses it; with `fresh_max` fresh views waiting, the ring
+    refuses more (train_frame answers accepted: false, retry_after_ms), so renderers never outrun the trainer
+    on a shared machine. A batch takes fresh views first (up to half of it), the rest uniformly.
+    """
+
+    def __init__(self, capacity: int = 2048, min_fill: int = 32, fresh_max: int = 64) -> None:
+        self.capacity = capacity
+        self.min_fill = min_fill
+        self.fresh_max = fresh_max
+        self._ring: deque[list] = deque(maxlen=capacity)  # [view, uses]
+        self._fresh: deque[list] = deque()
+        self._lock = threading.Lock()
+        self.added = 0
+        self.refused = 0
+
+    def accepting(self) -> bool:
+        with self._lock:
+            ok = len(self._fresh) < self.fresh_max or len(self._ring) < self.min_fill
+            if not ok:
+                self.refused += 1
+            return ok
+
+    def retry_after_ms(self) -> int:
+        return 200
+
+    def add(self, view) -> None:
+        entry = [view, 0]
+        with self._lock:
+            self._ring.append(entry)
+            self._fresh.append(entry)
+            self.added += 1
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._ring)
+
+    def sample(self, rng: np.random.Generator, n: int) -> list | None:
+        with self._lock:
+            if len(self._ring) < self.min_fill:
+                return None
+            picks = []
+            while self._fresh and len(picks) < (n + 1) // 2:
+                e = self._fresh.popleft()
+                if e[1] == 0:
+                    picks.append(e)
+            picks += [self._ring[int(i)] for i in rng.integers(0, len(self._ring), n - len(picks))]
+            for e in picks:
+                e[1] += 1
+            return [e[0] for e in picks]
+
+    def stats(self) -> dict:
+        with self._lock:
+            return {
+                "kind": "stream",
+                "views": len(self._ring),
+                "capacity": self.capacity,
+                "added": self.added,
+                "fresh": len(self._fresh),
+                "refused": self.refused,
+            }
+
+
+@dataclass
+class Lease:
+    id: str
+    worker: str
+    indices: list[int]
+    issued_at: float
+    last_contact: float
+
+
+@dataclass
+class WorkerInfo:
+    name: str
+    first_seen: float
+    last_contact: float
+    frames: int = 0
+    leases: int = 0
+    info: dict = field(default_factory=dict)
+
+
+class LeaseTable:
+    """The stream's index space (module doc). Thread-safe."""
+
+    def __init__(
+        self, job: dict, frames: int | None = None, lease_timeout_s: float = LEASE_TIMEOUT_S
+    ) -> None:
+        self.job = job
+        self.frames = frames  # total indices to hand out (None: until the stream closes)
+        self.lease_timeout_s = lease_timeout_s
+        self.next_index = 0
+        self.requeued: deque[int] = deque()
+        self.leases: dict[str, Lease] = {}
+        self.received: set[int] = set()
+        self.workers: dict[str, WorkerInfo] = {}
+        self.closed = False
+        self.reassigned = 0
+        self._n = 0
+        self._lock = threading.Lock()
+
+    def _expire(self, now: float) -> None:
+        for lid in [k for k, le in self.leases.items() if now - le.last_contact > self.lease_timeout_s]:
+            le = self.leases.pop(lid)
+            back = [i for i in le.indices if i not in self.received]
+            self.requeued.extend(back)
+            self.reassigned += len(back)
+
+    def lease(self, worker: str, n: int, info: dict | None = None) -> dict:
+        now = time.monotonic()
+        with self._lock:
+            w = self.workers.get(worker)
+            if w is None:
+                w = self.workers[worker] = WorkerInfo(worker, now, now)
+            w.last_contact = now
+            if info:
+                w.info.update(info)
+            self._expire(now)
+            if self.closed:
+                return {"state": "closed", "indices": []}
+            out: list[int] = []
+            while self.requeued and len(out) < n:
+                i = self.requeued.popleft()
+                if i not in self.received:
+                    out.append(i)
+            while len(out) < n and (self.frames is None or self.next_index < self.frames):
+                out.append(self.next_index)
+                self.next_index += 1
+            if not out:
+                done = self.frames is not None and len(self.received) >= self.frames
+                return {"state": "done" if done else "wait", "indices": [], "retry_after_ms": 500}
+            self._n += 1
+            lid = f"{worker}#{self._n}"
+            self.leases[lid] = Lease(lid, worker, out, now, now)
+            w.leases += 1
+            return {"state": "open", "lease": lid, "indices": out}
+
+    def arrived(self, index: int, worker: str | None, lease_id: str | None) -> bool:
+        """Record a frame; False when the index had already arrived (a duplicate)."""
+        now = time.monotonic()
+        with self._lock:
+            if worker is not None:
+                w = self.workers.get(worker)
+                if w is None:
+                    w = self.workers[worker] = WorkerInfo(worker, now, now)
+                w.last_contact = now
+                w.frames += 1
+            le = self.leases.get(lease_id or "")
+            if le is not None:
+                le.last_contact = now
+                if all(i in self.received or i == index for i in le.indices):
+                    self.leases.pop(le.id, None)
+            if index in self.received:
+                return False
+            self.received.add(index)
+            return True
+
+    def close(self) -> None:
+        with self._lock:
+            self.closed = True
+
+    def status(self) -> dict:
+        now = time.monotonic()
+        with self._lock:
+            return {
+                "closed": self.closed,
+                "frames": self.frames,
+                "received": len(self.received),
+                "next_index": self.next_index,
+                "outstanding": sum(len(le.indices) for le in self.leases.values()),
+                "reassigned": self.reassigned,
+                "workers": {
+                    w.name: {
+                        "frames": w.frames,
+                        "leases": w.leases,
+                        "silent_s": now - w.last_contact,
+                        **w.info,
+                    }
+                    for w in self.workers.values()
+                },
+            }
+
+
+class TwoStageSession:
+    """A two-stage model training from one view source for a wall-clock budget (module doc)."""
+
+    def __init__(
+        self,
+        model: TwoStage,
+        source,
+        budget_s: float,
+        backgrounds: str | None = None,
+        others: list | None = None,
+        batch_size: int | None = None,
+        stages: tuple[str, ...] = ("keypoints", "localizer"),
+    ) -> None:
+        self.model = model
+        self.source = source
+        self.budget_s = float(budget_s)
+        model.budget_s = self.budget_s
+        photos = CP.PhotoBank(backgrounds) if backgrounds else None
+        self.backdrops = {
+            "keypoints": CP.Backdrops(photos, seed=int(model.kp.np_rng.integers(1 << 30))),
+            "localizer": CP.Backdrops(photos, seed=int(model.loc.np_rng.integers(1 << 30))),
+        }
+        self.others = others
+        self.loops: dict[str, StageLoop] = {}
+        for name in stages:
+            trainer = model.kp if name == "keypoints" else model.loc
+            bs = batch_size or trainer.train_cfg.batch_size
+            make = self._maker(name, bs)
+            self.loops[name] = StageLoop(name, trainer, make, self.budget_s, model.elapsed_s.get(name, 0.0))
+        self.started_at: float | None = None
+
+    def _maker(self, name: str, bs: int):
+        backdrops = self.backdrops[name]
+        batch = self.model.keypoint_batch if name == "keypoints" else self.model.localizer_batch
+
+        def make(rng: np.random.Generator):
+            views = self.source.sample(rng, bs)
+            if views is None:
+                return None
+            return batch(views, rng, backdrops, self.others)
+
+        return make
+
+    def start(self) -> None:
+        self.started_at = time.monotonic()
+        for loop in self.loops.values():
+            loop.start()
+
+    def stop(self) -> None:
+        for loop in self.loops.values():
+            loop.stop()
+        self.sync_elapsed()
+
+    def sync_elapsed(self) -> None:
+        for name, loop in self.loops.items():
+            self.model.elapsed_s[name] = loop.elapsed_s
+
+    def running(self) -> bool:
+        return any(loop.running() for loop in self.loops.values())
+
+    def finished(self) -> bool:
+        return all(loop.done() for loop in self.loops.values())
+
+    def save(self, path) -> object:
+        self.sync_elapsed()
+        return self.model.save(path)
+
+    def status(self) -> dict:
+        st = {name: loop.status() for name, loop in self.loops.items()}
+        err = next((s["error"] for s in st.values() if s["error"]), None)
+        kp = st.get("keypoints") or next(iter(st.values()))
+        out = {
+            "kind": "two_stage",
+            "training": self.running(),
+            "finished": self.finished(),
+            "stages": st,
+            "source": self.source.stats(),
+            "error": err,
+            # the single-model fields older clients read
+            "step": kp["step"],
+            "loss": kp["loss"],
+            "steps_per_s": kp["steps_per_s"],
+        }
+        return out
