@@ -13,14 +13,17 @@ export MPLBACKEND ?= Agg
 
 all: test
 
-# torch 2.14.1 + torchvision 0.29.1 lie on this machine's disk (pip takes them from there); pyrender is installed
-# without its dependencies because its PyOpenGL==3.1.0 pin forbids OSMesa (see README, "Why these packages").
+# torch 2.14.1 + torchvision 0.29.1 lie on this machine's disk (pip takes them from there). pyrender 0.1.45 ships
+# inside keyloc (third_party/pyrender): its PyPI release pins PyOpenGL==3.1.0, which forbids OSMesa (see
+# third_party/README.md). requirements.lock pins setuptools too: the venv's bundled 65.5 cannot build keyloc.
+# Each pip step fails the target when pip fails (grep only hides the index warnings).
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(PY) || $(PY_SYS) -m venv $(VENV)
 	$(PY) -m pip install -q -r requirements.lock 2>&1 | grep -v "^WARNING: Location" ; test $${PIPESTATUS[0]} -eq 0
-	$(PY) -m pip install -q --no-deps pyrender==0.1.45 2>&1 | grep -v "^WARNING: Location" || true
-	$(PY) -m pip install -q --no-deps --no-build-isolation -e . 2>&1 | grep -v "^WARNING: Location" || true
-	$(PY) -c "import torch, torchvision, cv2, zmq, pyrender, trimesh" 
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e . 2>&1 | grep -v "^WARNING: Location" ; test $${PIPESTATUS[0]} -eq 0
+	@# an older .venv has PyPI's pyrender, which would shadow the vendored copy
+	@if $(PY) -m pip show -q pyrender >/dev/null 2>&1; then $(PY) -m pip uninstall -q -y pyrender; fi
+	$(PY) -c "import torch, torchvision, cv2, zmq, pyrender, trimesh; assert 'third_party' in pyrender.__file__"
 	@touch $(STAMP)
 
 setup: system $(STAMP)
