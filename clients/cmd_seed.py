@@ -1,10 +1,13 @@
 """`keyloc seed`: propose N keypoints on a CAD model and write a keyloc.keypoints v1 file.
 
+A mesh whose diameter is outside 1 mm - 20 m (almost always: wrong --units) is refused with exit code 2 unless
+--force is given.
+
 Runs in-process: it calls the same library the scene service's `seed` op calls (scene_server.mesh.load_mesh,
 scene_server.generate.seed.seed_keypoints), so no service is started and `--scene` is not needed.
 
     keyloc seed --mesh M --method {random,fps,orb,sift,surf} -n N --out kp.json
-                [--seed S] [--views V] [--min-spacing M] [--units m|mm|auto]
+                [--seed S] [--views V] [--min-spacing M] [--units m|mm|auto] [--force]
     keyloc seed --mesh M --method imported --points P.json --out kp.json   # [[x, y, z], ...] in metres, or
                 [--kpts3d-dataset lmo --kpts3d-obj 1]                        # the semantic-keypoints file (mm)
 """
@@ -33,6 +36,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--views", type=int, default=24, help="rendered views (default 24)")
     p.add_argument("--min-spacing", type=float, default=None, help="metres (default 2%% of the diameter)")
     p.add_argument("--units", choices=("auto", "m", "mm"), default="auto")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="accept a mesh whose diameter is outside 1 mm - 20 m (refused by default: wrong units)",
+    )
     p.add_argument("--points", help="imported: JSON [[x, y, z], ...] in metres, or a kpts3d file")
     p.add_argument(
         "--kpts3d-dataset", default=None, help="imported: dataset key of a kpts3d file (mm), e.g. lmo"
@@ -44,10 +52,11 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from scene_server.generate.keypoints_file import save_keypoints
     from scene_server.generate.seed import SeedError, import_keypoints, read_kpts3d_json, seed_keypoints
-    from scene_server.mesh import MeshLoadError, load_mesh
+    from scene_server.mesh import MeshLoadError, check_plausible_size, load_mesh
 
     try:
         lm = load_mesh(args.mesh, units=args.units)
+        check_plausible_size(lm, force=args.force)
     except MeshLoadError as e:
         print(f"keyloc seed: {e}", file=sys.stderr)
         return 2

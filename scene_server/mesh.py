@@ -27,10 +27,37 @@ import trimesh
 
 SUPPORTED_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl")
 AUTO_MM_DIAMETER = 10.0  # file units; above this, a unitless file is taken to be in millimetres
+# The diameters (metres) of the objects keyloc is for. Outside it the units are almost surely wrong (a mm file
+# read as metres is 1000x too big); the commands refuse such a mesh unless --force, the service warns.
+PLAUSIBLE_DIAMETER_M = (1e-3, 20.0)
 
 
 class MeshLoadError(ValueError):
     """A mesh file that cannot be used: missing, unsupported, unreadable or without triangles."""
+
+
+class MeshSizeError(MeshLoadError):
+    """A mesh whose diameter lies outside PLAUSIBLE_DIAMETER_M (almost always: the wrong units)."""
+
+
+def implausible_size(diameter_m: float, units: str) -> str | None:
+    """Why a diameter (metres, read with `units` "m" or "mm") is not an object's, or None when it is plausible."""
+    lo, hi = PLAUSIBLE_DIAMETER_M
+    if lo <= diameter_m <= hi:
+        return None
+    other, as_other = ("mm", diameter_m / 1000.0) if units == "m" else ("m", diameter_m * 1000.0)
+    return (
+        f"diameter {diameter_m:.4g} m (read as {units}) is outside the plausible range 1 mm - 20 m for an object; "
+        f"the units are probably wrong (read as {other} it would be {as_other:.4g} m)"
+    )
+
+
+def check_plausible_size(lm: LoadedMesh, force: bool = False) -> None:
+    """The commands' size rule: raise MeshSizeError (one line: the diameter, the units, what to pass) when the
+    diameter is implausible, unless `force`."""
+    why = implausible_size(lm.diameter, lm.units_chosen)
+    if why is not None and not force:
+        raise MeshSizeError(f"{lm.path}: {why}; pass the right --units, or --force if the size is real")
 
 
 @dataclass
@@ -168,7 +195,7 @@ def load_mesh(path: str | Path, units: str = "auto") -> LoadedMesh:
     if scale != 1.0:
         mesh.apply_scale(scale)
     diameter = diameter_file * scale
-    if diameter < 1e-3 or diameter > 20.0:
+    if implausible_size(diameter, chosen) is not None:
         warnings.append(f"diameter {diameter:.6g} m is implausible for an object; check the units")
 
     visual = mesh.visual

@@ -167,3 +167,53 @@ def test_keyloc_seed_command_writes_a_valid_file(box_mesh, tmp_path, capsys):
     assert f"wrote {out}" in capsys.readouterr().out
     ks = load_keypoints(out, box_mesh)
     assert len(ks.keypoints) == 6 and ks.seeder.method == "fps" and ks.seeder.views == 4
+
+
+# ----------------------------------------------------------------------- an implausible size refuses to seed
+
+
+@pytest.fixture(scope="module")
+def millimetre_box(tmp_path_factory):
+    """A 200 x 150 x 100 mm box written in millimetres (a PLY carries no units)."""
+    import trimesh
+
+    p = tmp_path_factory.mktemp("mm") / "box_mm.ply"
+    trimesh.creation.box(extents=(200.0, 150.0, 100.0)).export(p)
+    return p
+
+
+def _seed(capsys, mesh, out, *extra: str) -> tuple[int, str]:
+    from clients.cli import main
+
+    rc = main(
+        ["seed", "--mesh", str(mesh), "--method", "fps", "-n", "4", "--views", "2", "--out", str(out), *extra]
+    )
+    return rc, capsys.readouterr().err
+
+
+def test_keyloc_seed_refuses_a_millimetre_mesh_read_as_metres(millimetre_box, tmp_path, capsys):
+    out = tmp_path / "kp.json"
+    rc, err = _seed(capsys, millimetre_box, out, "--units", "m")
+    assert rc == 2 and not out.exists()
+    diameter = float(np.sqrt(200.0**2 + 150.0**2 + 100.0**2))  # 269.26 m read as metres
+    line = err.strip().splitlines()[-1]
+    assert f"{diameter:.4g} m" in line and "1 mm - 20 m" in line and "--force" in line and "--units" in line
+
+
+def test_keyloc_seed_refuses_a_metre_mesh_read_as_millimetres(box_mesh, tmp_path, capsys):
+    rc, err = _seed(capsys, box_mesh.path, tmp_path / "kp.json", "--units", "mm")
+    assert rc == 2 and "1 mm - 20 m" in err  # 0.27 mm
+
+
+def test_keyloc_seed_force_accepts_the_implausible_size(millimetre_box, tmp_path, capsys):
+    out = tmp_path / "kp.json"
+    rc, err = _seed(capsys, millimetre_box, out, "--units", "m", "--force")
+    assert rc == 0 and out.exists() and "implausible" in err  # still warned
+
+
+def test_the_plausible_range_is_stated_once_in_mesh_py():
+    from scene_server import mesh
+
+    assert mesh.PLAUSIBLE_DIAMETER_M == (1e-3, 20.0)
+    assert mesh.implausible_size(0.999e-3, "m") and mesh.implausible_size(20.001, "m")
+    assert mesh.implausible_size(1e-3, "m") is None and mesh.implausible_size(20.0, "m") is None
