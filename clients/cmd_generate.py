@@ -2,6 +2,10 @@
 
 Renders a domain-randomized BOP dataset (plus keyloc's keypoint extension) with a progress bar. A killed run
 resumes when the same command is run again; a larger -n extends the dataset.
+
+--out must be a new or empty folder, or this same dataset (to resume or extend it); a file, a non-empty folder
+that holds no keyloc dataset, and a folder inside another dataset are refused. A mesh whose diameter is outside
+1 mm - 20 m (almost always: wrong --units) is refused unless --force. Errors are one line, exit code 2.
 """
 
 from __future__ import annotations
@@ -26,6 +30,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="render processes (1 = this process)")
     p.add_argument("--units", choices=("auto", "m", "mm"), default="auto", help="mesh units")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="accept a mesh whose diameter is outside 1 mm - 20 m (refused by default: wrong units)",
+    )
     p.add_argument(
         "--config",
         default=None,
@@ -65,9 +74,10 @@ def run(args) -> int:
             split=args.split,
             antialias=args.antialias,
             progress=not args.no_progress,
+            force_size=args.force,
         )
-    except (GenerateError, ValueError, FileNotFoundError) as e:
-        print(f"keyloc generate: error: {e}", file=sys.stderr)
+    except (GenerateError, ValueError, OSError) as e:
+        print(f"keyloc generate: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     print(
         json.dumps({k: summary[k] for k in ("out", "n_frames", "rendered", "resumed_from", "frames_per_s")})

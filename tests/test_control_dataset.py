@@ -284,3 +284,103 @@ def test_stream_mixes_in_saved_frames_by_seed_and_index(inputs, reference):
         assert np.array_equal(uv, f.instances[0].uv) and np.array_equal(vis, f.instances[0].vis)
         assert np.array_equal(image, ds.load_rgb(f)) and np.array_equal(K, f.K)
         assert prior is not None and prior[0].shape == uv.shape
+
+
+# ------------------------------------------------------------------- file modes and the --out folder rules
+
+
+def _generate(inputs, out, n: int = 1, **kw):
+    return generate(
+        inputs["mesh"], inputs["kp"], n, out, seed=SEED, workers=1, config=inputs["config"], units="m",
+        progress=False, **kw,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027], ids=["umask022", "umask027"])
+def test_generated_files_get_the_mode_the_umask_gives(inputs, tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        _generate(inputs, tmp_path / "ds")
+    finally:
+        os.umask(old)
+    files = [p for p in (tmp_path / "ds").rglob("*") if p.is_file()]
+    assert len(files) > 10
+    modes = {oct(p.stat().st_mode & 0o777) for p in files}
+    assert modes == {oct(0o666 & ~umask)}  # 0o644 under umask 022, 0o640 under 027
+
+
+def test_a_non_empty_out_that_is_no_dataset_is_refused(inputs, tmp_path):
+    out = tmp_path / "photos"
+    out.mkdir()
+    (out / "holiday.jpg").write_bytes(b"not ours")
+    with pytest.raises(GenerateError, match="not empty"):
+        _generate(inputs, out)
+    assert sorted(p.name for p in out.iterdir()) == ["holiday.jpg"]
+
+
+def test_an_empty_existing_out_is_used(inputs, tmp_path):
+    out = tmp_path / "empty"
+    out.mkdir()
+    assert _generate(inputs, out)["n_frames"] == 1
+
+
+def test_an_out_inside_another_dataset_is_refused(inputs, reference):
+    nested = reference / "train" / "nested"
+    with pytest.raises(GenerateError, match="inside the dataset"):
+        _generate(inputs, nested)
+    assert not nested.exists()
+
+
+def test_rerunning_the_same_dataset_resumes_in_its_folder(inputs, reference):
+    summary = _generate(inputs, reference, n=N)
+    assert summary["resumed_from"] == N and summary["rendered"] == 0
+
+
+def _cli(capsys, *argv: str) -> tuple[int, list[str]]:
+    from clients.cli import main
+
+    rc = main(["generate", *argv, "--no-progress"])
+    return rc, capsys.readouterr().err.strip().splitlines()
+
+
+def test_keyloc_generate_on_an_existing_file_is_one_line(inputs, tmp_path, capsys):
+    out = tmp_path / "a_file"
+    out.write_text("x")
+    rc, err = _cli(capsys, "--mesh", str(inputs["mesh"]), "--keypoints", str(inputs["kp"]), "-n", "1",
+                   "--out", str(out), "--units", "m", "--config", str(inputs["config_path"]))  # fmt: skip
+    assert rc == 2 and len(err) == 1 and str(out) in err[0] and "is a file" in err[0]
+    assert out.read_text() == "x"
+
+
+@pytest.fixture(scope="module")
+def millimetre_object(tmp_path_factory):
+    """The test object written in millimetres, and a keypoint file made for it read as metres (204 m)."""
+    from _control_common import two_box_mesh, write_keypoints
+
+    tmp = tmp_path_factory.mktemp("mmobj")
+    mesh = two_box_mesh()
+    mesh.apply_scale(1000.0)
+    path = tmp / "two_boxes_mm.ply"
+    mesh.export(path)
+    lm = load_mesh(path, "m")
+    kp = write_keypoints(tmp / "kp.json", lm, np.asarray(lm.mesh.vertices[:4]))
+    return path, kp, lm.diameter
+
+
+def test_keyloc_generate_refuses_a_millimetre_mesh_read_as_metres(
+    inputs, millimetre_object, tmp_path, capsys
+):
+    mesh, kp, diameter = millimetre_object
+    out = tmp_path / "ds"
+    rc, err = _cli(capsys, "--mesh", str(mesh), "--keypoints", str(kp), "-n", "1", "--out", str(out),
+                   "--units", "m", "--config", str(inputs["config_path"]))  # fmt: skip
+    assert rc == 2 and len(err) == 1 and not out.exists()
+    assert f"{diameter:.4g} m" in err[0] and "1 mm - 20 m" in err[0] and "--force" in err[0]
+
+
+def test_keyloc_generate_force_renders_the_implausible_size(inputs, millimetre_object, tmp_path, capsys):
+    mesh, kp, _ = millimetre_object
+    out = tmp_path / "ds"
+    rc, _ = _cli(capsys, "--mesh", str(mesh), "--keypoints", str(kp), "-n", "1", "--out", str(out),
+                 "--units", "m", "--config", str(inputs["config_path"]), "--force")  # fmt: skip
+    assert rc == 0 and len(Dataset(out)) == 1

@@ -1,4 +1,4 @@
-"""Write keyloc datasets: the BOP layout plus keyloc's extension (CONTRACTS.md, "Datasets").
+"""Write keyloc datasets: the BOP layout plus keyloc's extension (docs/formats.md, "Datasets").
 
     DIR/manifest.json                       keyloc version, seed, conventions, units, randomization config
     DIR/camera.json                         BOP dataset camera (base intrinsics, image size, depth_scale)
@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
+import secrets
 from pathlib import Path
 
 import cv2
@@ -53,10 +53,14 @@ def scene_and_image(index: int) -> tuple[int, int]:
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write `data` to `path` so that readers see either the old file or the whole new one."""
+    """Write `data` to `path` so that readers see either the old file or the whole new one.
+
+    The temporary file is created with mode 0o666 and the kernel applies the process umask, as for any new file
+    (0o644 under umask 022); tempfile.mkstemp would make it 0o600, unreadable for other users and containers."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(6)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -283,7 +287,11 @@ class DatasetWriter:
         manifest: dict,
         camera: dict,
     ) -> None:
-        """Models (LoadedMesh per obj_id), keypoint-set files (their JSON), manifest and camera.json."""
+        """Manifest, models (LoadedMesh per obj_id), keypoint-set files (their JSON) and camera.json.
+
+        The manifest comes first: a run killed while writing the rest leaves a folder that says whose it is, so
+        the same command resumes there (generate refuses a non-empty folder without a manifest)."""
+        atomic_write_bytes(self.root / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
         info = {}
         for obj_id, lm in sorted(models.items()):
             write_model_ply(self.root / "models" / f"obj_{obj_id:06d}.ply", lm.mesh)
@@ -294,7 +302,6 @@ class DatasetWriter:
                 self.root / "keypoints" / f"obj_{obj_id:06d}.json", (json.dumps(kp, indent=1) + "\n").encode()
             )
         atomic_write_json(self.root / "camera.json", camera)
-        atomic_write_bytes(self.root / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
 
     # -- frames
 

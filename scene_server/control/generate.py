@@ -8,6 +8,10 @@
 - Resumable: a frame is finished once its record is written (bop_writer); a rerun renders only the frames
   without one and clears temporary files left by a killed run. A rerun with a different seed, config, mesh or
   keypoints is refused (its frames would not match); a rerun with a larger n extends the dataset.
+- The output folder: new, empty, or a keyloc dataset of the same identity (its manifest.json, written first).
+  Anything else is refused before a byte is written: a file, a non-empty folder without a manifest, and a
+  folder inside another dataset (a keyloc or BOP dataset root above it), e.g. another dataset's train/.
+- The mesh must have a plausible diameter (scene_server.mesh.PLAUSIBLE_DIAMETER_M) unless `force_size`.
 - Progress: a tqdm bar with frames/s and ETA on stderr.
 """
 
@@ -149,6 +153,41 @@ def _worker_close() -> None:
 # main side
 
 
+def _is_keyloc_manifest(path: Path) -> bool:
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(d, dict) and str(d.get("format", "")).startswith("keyloc.")
+
+
+def _dataset_root_above(path: Path) -> Path | None:
+    """The nearest folder strictly above `path` that is a dataset root: a keyloc dataset or pool (a manifest.json
+    whose format is keyloc's) or a BOP dataset (camera.json beside models/)."""
+    for parent in path.resolve().parents:
+        if _is_keyloc_manifest(parent / "manifest.json") or (
+            (parent / "camera.json").is_file() and (parent / "models").is_dir()
+        ):
+            return parent
+    return None
+
+
+def check_out_folder(out: Path) -> None:
+    """The output-folder rules of the module docstring, except the identity check (done on the manifest)."""
+    if out.exists() and not out.is_dir():
+        raise GenerateError(f"--out {out} is a file, not a folder; choose a new or empty folder")
+    above = _dataset_root_above(out)
+    if above is not None:
+        raise GenerateError(
+            f"--out {out} is inside the dataset {above}; a dataset cannot hold another one, choose a folder outside it"
+        )
+    if out.is_dir() and not (out / "manifest.json").exists() and any(out.iterdir()):
+        raise GenerateError(
+            f"--out {out} is not empty and holds no keyloc dataset (no manifest.json); "
+            "choose a new or empty folder"
+        )
+
+
 def _clear_temporaries(split_dir: Path) -> int:
     n = 0
     if not split_dir.is_dir():
@@ -176,17 +215,25 @@ def generate(
     antialias: bool = False,
     progress: bool = True,
     rebuild_every_s: float = 10.0,
+    force_size: bool = False,
 ) -> dict:
-    """Generate (or resume, or extend) a dataset of n frames in `out`. Returns a summary dict."""
+    """Generate (or resume, or extend) a dataset of n frames in `out`. Returns a summary dict.
+
+    `force_size`: accept a mesh whose diameter is outside the plausible range (the `--force` of the command)."""
     set_thread_env()
-    from scene_server.mesh import load_mesh
+    from scene_server.mesh import MeshLoadError, check_plausible_size, load_mesh
 
     if n < 1:
         raise GenerateError("n must be >= 1")
     if workers < 1:
         raise GenerateError("workers must be >= 1")
     out = Path(out)
-    lm = load_mesh(mesh, units)
+    check_out_folder(out)
+    try:
+        lm = load_mesh(mesh, units)
+        check_plausible_size(lm, force=force_size)
+    except MeshLoadError as e:
+        raise GenerateError(str(e)) from None
     kp_json, kp_xyz = load_keypoints_file(keypoints, lm)
     cfg = for_mesh(config or RandomizationConfig(), lm.mesh)
     identity = {
