@@ -29,6 +29,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -37,6 +38,9 @@ from . import pose_error as pe
 from . import recall as rc
 from .bop_csv import BopEstimate, average_time_per_image, read_bop_csv
 from .symmetry import MAX_SYM_DISC_STEP, has_symmetries, identity_only, symmetry_transformations
+
+if TYPE_CHECKING:
+    from scene_server.control.bop_reader import Dataset
 
 MM_PER_M = 1000.0
 # The vertices' extent may differ a little from models_info's diameter (models_eval is resampled: 0.1 % on
@@ -97,7 +101,7 @@ def model_obj_ids(models_dir: Path) -> set[int]:
     return out
 
 
-def load_scoring_objects(models_dir: Path, info_path: Path, obj_ids) -> dict[int, ScoringObject]:
+def load_scoring_objects(models_dir: Path, info_path: Path, obj_ids: set[int]) -> dict[int, ScoringObject]:
     """The models of obj_ids (vertices and faces, mm → m), their diameters (mm → m) and symmetries.
 
     Raises ScoreInputError when models_info.json lacks an object or its diameter, or when the vertices do not
@@ -137,7 +141,9 @@ def load_scoring_objects(models_dir: Path, info_path: Path, obj_ids) -> dict[int
     return out
 
 
-def load_targets(targets_path: Path | None, dataset, frames: set[tuple[int, int]]) -> tuple[list[dict], str]:
+def load_targets(
+    targets_path: Path | None, dataset: Dataset, frames: set[tuple[int, int]]
+) -> tuple[list[dict], str]:
     """The BOP targets (scene_id, im_id, obj_id, inst_count) and where they came from.
 
     targets_path None: DIR/test_targets_bop19.json for the test split when present, else one target per
@@ -184,7 +190,7 @@ def _image_size(frame) -> tuple[int, int]:
         return im.size
 
 
-def load_scenes(dataset, keys: set[tuple[int, int]]) -> tuple[dict[int, rc.BopScene], dict]:
+def load_scenes(dataset: Dataset, keys: set[tuple[int, int]]) -> tuple[dict[int, rc.BopScene], dict]:
     """recall.BopScene per scene for the images `keys` (GT in metres, visib_fract, K, the image size of the
     scene's first such image) and the bop_reader Frames."""
     scenes: dict[int, rc.BopScene] = {}
@@ -204,7 +210,12 @@ def load_scenes(dataset, keys: set[tuple[int, int]]) -> tuple[dict[int, rc.BopSc
 
 
 def check_estimates(
-    estimates: list[BopEstimate], csv_path, dataset, frames, models_dir: Path, obj_ids
+    estimates: list[BopEstimate],
+    csv_path: str | Path,
+    dataset: Dataset,
+    frames: set[tuple[int, int]],
+    models_dir: Path,
+    obj_ids: set[int],
 ) -> None:
     """Every estimate names a scene and an image of the dataset and an object with a model."""
     scene_ids = set(dataset.scene_ids())
@@ -230,7 +241,9 @@ def _matching_gt(e: BopEstimate, scenes: dict[int, rc.BopScene]) -> list[tuple[i
     return [(i, g) for i, g in enumerate(scenes[e.scene_id].gt[e.im_id]) if g.obj_id == e.obj_id]
 
 
-def check_translation_units(estimates: list[BopEstimate], scenes, csv_path) -> float | None:
+def check_translation_units(
+    estimates: list[BopEstimate], scenes: dict[int, rc.BopScene], csv_path: str | Path
+) -> float | None:
     """Median ‖t_est‖ / ‖t_gt‖ (nearest GT instance of the object); ScoreInputError when it is far from 1."""
     ratios = []
     for e in estimates:
@@ -256,7 +269,9 @@ def check_translation_units(estimates: list[BopEstimate], scenes, csv_path) -> f
     return med
 
 
-def check_object_scale(objects: dict[int, ScoringObject], scenes, info_path: Path, dataset) -> None:
+def check_object_scale(
+    objects: dict[int, ScoringObject], scenes: dict[int, rc.BopScene], info_path: Path, dataset: Dataset
+) -> None:
     """Each object's diameter over its GT distance lies in SIZE_TO_DISTANCE_RANGE (units agree)."""
     lo, hi = SIZE_TO_DISTANCE_RANGE
     for obj_id, obj in objects.items():
@@ -469,8 +484,7 @@ def score_results(
     check_object_scale(objects, scenes, info_path, dataset)
     t_ratio = check_translation_units(estimates, scenes, results_path)
 
-    target_frames = {(int(t["scene_id"]), int(t["im_id"])) for t in targets}
-    with_depth = vsd and all(frame_of[k].depth_path is not None for k in target_frames | {k for k in keys})
+    with_depth = vsd and all(frame_of[k].depth_path is not None for k in keys)
     depth_cache: dict[tuple[int, int], np.ndarray] = {}
 
     def depth_of(scene_id: int, im_id: int) -> np.ndarray:
