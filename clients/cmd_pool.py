@@ -65,7 +65,7 @@ def render_pool(
     from protocol.client import Client
     from protocol.errors import RemoteError, ServiceTimeout
     from scene_server.control.generate import load_keypoints_file
-    from scene_server.control.pool import pending_shards
+    from scene_server.control.pool import PoolSpec, pending_shards
     from scene_server.control.pool_format import PoolError, read_manifest
     from scene_server.control.randomize import RandomizationConfig, for_mesh
     from scene_server.mesh import load_mesh
@@ -83,7 +83,17 @@ def render_pool(
             old = read_manifest(out_p)
         except PoolError as e:
             raise PoolRenderError(str(e)) from None
+        ident = PoolSpec(lm.sha256, lm.units_chosen, kp_json["sha256"], cfg.to_json(), int(seed)).identity()
+        diff = sorted(k for k in ident if (old.get("identity") or {}).get(k) != ident[k])
+        if diff:
+            raise PoolRenderError(
+                f"{out} holds another pool (differs in: {', '.join(diff)}); choose another --out or delete it"
+            )
         n = max(n, int(old.get("n_views", 0)))
+    elif out_p.is_dir() and any(out_p.iterdir()):
+        raise PoolRenderError(
+            f"--out {out}: the folder is not empty and holds no pool; choose an empty or new one"
+        )
     pending = pending_shards(out_p, n)
     args_base = {
         "keypoints": kp_json,

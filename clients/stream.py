@@ -280,6 +280,14 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
     status: dict | None = None
     failure: str | None = None
     saved_step = None
+
+    def dead(silent_s: float) -> str:
+        saved = f"last saved at step {saved_step}" if saved_step is not None else "not saved in this run"
+        return (
+            f"the NN service at {nn_ep} has not answered for {silent_s:.0f} s: it died or hangs. Restart it and "
+            f"rerun the same command: training resumes from {out} ({saved})."
+        )
+
     try:
         while True:
             time.sleep(0.1)
@@ -291,11 +299,7 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
                     nn_ok_at = time.monotonic()
                 except ServiceTimeout:
                     if time.monotonic() - nn_ok_at > opts.dead_after_s:
-                        failure = (
-                            f"the NN service at {nn_ep} has not answered for {opts.dead_after_s:.0f} s: it died "
-                            f"or hangs. Restart it and rerun the same command: training resumes from {out} "
-                            f"({'last saved at step ' + str(saved_step) if saved_step is not None else 'not saved in this run'})."
-                        )
+                        failure = dead(time.monotonic() - nn_ok_at)
                         break
                 if status is not None:
                     if isinstance(status.get("loss"), int | float):
@@ -331,9 +335,20 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
             if now - last_save >= opts.save_every_s:
                 last_save = now
                 try:
-                    res, _ = nn.call("save", {"path": str(out.resolve())}, wait_busy_s=60.0)
+                    # a checkpoint of the two-stage model takes well under a second; a silent service is dead
+                    res, _ = nn.call(
+                        "save",
+                        {"path": str(out.resolve())},
+                        wait_busy_s=30.0,
+                        timeout_s=opts.dead_after_s,
+                        retries=1,
+                    )
                     saved_step = res.get("step")
-                except (ServiceTimeout, RemoteError) as e:
+                    nn_ok_at = time.monotonic()
+                except ServiceTimeout:
+                    failure = dead(time.monotonic() - nn_ok_at)
+                    break
+                except RemoteError as e:
                     failure = f"the NN service at {nn_ep} could not save {out}: {e}"
                     break
             if opts.progress and now - last_print >= 0.5:

@@ -92,6 +92,7 @@ class Composite:
     vis: np.ndarray  # [K] int64 keyloc codes (0 also where a keypoint leaves the output)
     A: np.ndarray  # [2, 3] full image px -> output px
     box: np.ndarray  # [4] the object's amodal box in output px (x_min, y_min, x_max, y_max)
+    occluder: np.ndarray | None = None  # bool [h, w]: pixels the occluders cover (None: no occluder)
 
 
 # ------------------------------------------------------------------------------------------------ geometry
@@ -398,6 +399,7 @@ def composite(
     uv = G.apply_affine(A, view.uv)
     vis = np.asarray(view.vis, np.int64).copy()
 
+    occ = None
     if effects and rng.uniform() < cfg.occluder_p:
         occ = np.zeros(out_hw, bool)
         for _ in range(int(rng.integers(cfg.n_occluders[0], cfg.n_occluders[1] + 1))):
@@ -416,4 +418,4 @@ def composite(
     if inside is not None:
         img[~inside] = 0  # after the camera effects: a crop's padding beyond the image border is exactly 0
     vis[~inside_out(uv, out_hw)] = VIS_OUTSIDE
-    return Composite(image=img, uv=uv, vis=vis, A=np.asarray(A, np.float64), box=box)
+    return Composite(image=img, uv=uv, vis=vis, A=np.asarray(A, np.float64), box=box, occluder=occ)

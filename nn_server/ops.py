@@ -202,6 +202,8 @@ def handle_train_frame(args: dict, buffers: dict) -> tuple[dict, dict]:
     res = online.submit(sample)
     if res.get("accepted") and not res.get("duplicate"):
         TS2.frame_arrived(args)
+    elif not res.get("accepted"):
+        TS2.frame_refused(args)
     res.update({"frame_id": frame_id, "step": online.trainer.step_count, "ring": len(online.ring)})
     if V.get_bool(args, "echo_target", False):
         res["target_uv"] = _target_uv(online.trainer, sample)

@@ -192,6 +192,13 @@ def open_frame_stream(args: dict, keypoints_sha256: str) -> tuple[dict, dict]:
     return {"started": True, "status": {"stream": table.status()}}, {}
 
 
+def frame_refused(args: dict) -> None:
+    """A streamed full frame refused by back-pressure: its worker is alive, its lease must not expire."""
+    if TS.table is not None:
+        w, le = args.get("worker"), args.get("lease")
+        TS.table.touch(w if isinstance(w, str) else None, le if isinstance(le, str) else None)
+
+
 def frame_arrived(args: dict) -> bool:
     """Record a streamed full frame in the lease table; False when its index had arrived before."""
     table = TS.table
@@ -279,6 +286,7 @@ def handle_train_view(args: dict, buffers: dict) -> tuple[dict, dict]:
     worker = args.get("worker") if isinstance(args.get("worker"), str) else None
     lease = args.get("lease") if isinstance(args.get("lease"), str) else None
     if not TS.ring.accepting():
+        TS.table.touch(worker, lease)
         return {
             "accepted": False,
             "duplicate": False,

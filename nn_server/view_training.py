@@ -216,6 +216,17 @@ class LeaseTable:
             w.leases += 1
             return {"state": "open", "lease": lid, "indices": out}
 
+    def touch(self, worker: str | None, lease_id: str | None) -> None:
+        """A worker is alive (e.g. its frame was refused by back-pressure): its lease must not expire."""
+        now = time.monotonic()
+        with self._lock:
+            w = self.workers.get(worker or "")
+            if w is not None:
+                w.last_contact = now
+            le = self.leases.get(lease_id or "")
+            if le is not None:
+                le.last_contact = now
+
     def arrived(self, index: int, worker: str | None, lease_id: str | None) -> bool:
         """Record a frame; False when the index had already arrived (a duplicate)."""
         now = time.monotonic()
