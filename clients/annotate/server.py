@@ -8,6 +8,10 @@ Routes
 
 Limits and checks
 - A POST body over `max_body` bytes (1 MiB) gets 413 before it is read; a POST without Content-Length gets 411.
+- Slow clients: the whole body must arrive within BODY_TIMEOUT_S (5 s) of the headers, however it trickles in,
+  else 408 and the connection is closed; any other read (request line, headers, an idle keep-alive connection)
+  gives up after IDLE_TIMEOUT_S (30 s) without data. Each connection has its own thread, so a stalled one never
+  delays the others.
 - A POST must be `Content-Type: application/json`: a cross-site HTML form cannot send that type without a CORS
   preflight, which this server never grants, so other web sites cannot drive the form.
 - When bound to loopback, the Host header must name the loopback server (a DNS-rebinding guard).
@@ -21,6 +25,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -37,6 +42,10 @@ FILES = {
     "/static/style.css": ("style.css", "text/css; charset=utf-8"),
 }
 MAX_BODY = 1 << 20  # 1 MiB
+# A 1 MiB body takes milliseconds on loopback or a LAN; one slower than this is stalled (or an attack that holds
+# a thread and a socket per connection).
+BODY_TIMEOUT_S = 5.0
+IDLE_TIMEOUT_S = 30.0  # no byte for this long: close (also ends idle keep-alive connections)
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 CSP = "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; frame-ancestors 'none'"
 
@@ -64,11 +73,18 @@ class AnnotateServer(ThreadingHTTPServer):
         return f"http://{host}:{port}/" if ":" not in host else f"http://[{host}]:{port}/"
 
 
+class BodyTimeout(Exception):
+    """The declared body did not arrive within BODY_TIMEOUT_S."""
+
+
 class Handler(BaseHTTPRequestHandler):
     server: AnnotateServer
     server_version = "keyloc-annotate"
     sys_version = ""
     protocol_version = "HTTP/1.1"
+    # socketserver's per-read socket timeout: a request line, header or idle connection that sends nothing for
+    # this long ends the connection (BaseHTTPRequestHandler catches the TimeoutError and closes it).
+    timeout = IDLE_TIMEOUT_S
 
     def log_message(self, fmt: str, *args) -> None:
         log.debug("%s " + fmt, self.address_string(), *args)
@@ -157,7 +173,13 @@ class Handler(BaseHTTPRequestHandler):
                 HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
                 f"request body of {n} bytes exceeds {self.server.max_body} bytes",
             )
-        raw = self.rfile.read(n)
+        try:
+            raw = self._read_body(n, time.monotonic() + BODY_TIMEOUT_S)
+        except BodyTimeout:
+            self.close_connection = True  # the rest of the body may still come: never read it as a request
+            return self._error(
+                HTTPStatus.REQUEST_TIMEOUT, f"the request body did not arrive within {BODY_TIMEOUT_S:g} s"
+            )
         if self.headers.get("Content-Type", "").split(";")[0].strip().lower() != "application/json":
             return self._error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "the body must be application/json")
         try:
@@ -172,6 +194,26 @@ class Handler(BaseHTTPRequestHandler):
             return self._error(HTTPStatus.NOT_FOUND, f"no such action: {path[:100]}")
         method = self.ACTIONS[action]
         self._dispatch(lambda s: getattr(s, method)(body))
+
+    def _read_body(self, n: int, deadline: float) -> bytes:
+        """n bytes of body by `deadline` (a total budget: each read waits only for the time left)."""
+        parts, got = [], 0
+        try:
+            while got < n:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise BodyTimeout
+                self.connection.settimeout(left)
+                chunk = self.rfile.read1(n - got)
+                if not chunk:  # the client closed its side before sending everything
+                    raise BodyTimeout
+                parts.append(chunk)
+                got += len(chunk)
+        except TimeoutError:
+            raise BodyTimeout from None
+        finally:
+            self.connection.settimeout(self.timeout)
+        return b"".join(parts)
 
     def _dispatch(self, fn) -> None:
         try:
