@@ -52,12 +52,18 @@ def implausible_size(diameter_m: float, units: str) -> str | None:
     )
 
 
+def size_refusal(path: str | Path, diameter_m: float, units: str) -> str | None:
+    """The commands' one-line refusal of an implausible size (what is wrong and what to pass), or None."""
+    why = implausible_size(diameter_m, units)
+    return None if why is None else f"{path}: {why}; pass the right --units, or --force if the size is real"
+
+
 def check_plausible_size(lm: LoadedMesh, force: bool = False) -> None:
-    """The commands' size rule: raise MeshSizeError (one line: the diameter, the units, what to pass) when the
-    diameter is implausible, unless `force`."""
-    why = implausible_size(lm.diameter, lm.units_chosen)
-    if why is not None and not force:
-        raise MeshSizeError(f"{lm.path}: {why}; pass the right --units, or --force if the size is real")
+    """The commands' size rule: raise MeshSizeError (size_refusal's line) when the diameter is implausible,
+    unless `force`."""
+    refusal = size_refusal(lm.path, lm.diameter, lm.units_chosen)
+    if refusal is not None and not force:
+        raise MeshSizeError(refusal)
 
 
 @dataclass

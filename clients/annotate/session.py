@@ -96,6 +96,7 @@ class Session:
     out_arg: str  # --out as typed, the page's default file name
     root: Path  # the folder the command started in; page paths stay inside it
     units: str = "auto"
+    force: bool = False  # accept a mesh of implausible size (scene_server.mesh.PLAUSIBLE_DIAMETER_M)
     op_timeout_s: float = 10.0  # render/raycast/project; load_mesh and seed use longer ones
     retries: int = 2
     seed_views: int = 24
@@ -165,6 +166,14 @@ class Session:
             else:
                 self.mesh_error = f"Cannot load the mesh {self.mesh_path}: {reason}"
             raise UserError(self.mesh_error, e.status) from None
+        from scene_server.mesh import size_refusal  # (trimesh loads only once a mesh is in hand)
+
+        refusal = size_refusal(self.mesh_path, float(self.mesh["diameter"]), str(self.mesh["units"]))
+        if refusal is not None and not self.force:
+            # the same rule as keyloc seed and generate: keypoints clicked on a 1000x mis-scaled mesh are useless
+            self.mesh, self.view = None, None
+            self.mesh_error = f"Cannot use the mesh: {refusal}"
+            raise UserError(self.mesh_error, 400)
         self.mesh_error = None
         if self.view is None:
             self.view = OrbitView.around(np.asarray(self.mesh["bounds"], np.float64))
