@@ -99,3 +99,45 @@ def test_pose_overlay_and_contact_sheet_shapes():
     assert ov.shape == img.shape and (ov != img).any()
     sheet = contact_sheet([ov] * 5, cols=3, tile_width=80, labels=list("abcde"))
     assert sheet.shape == (2 * 60 + 3 * 4, 3 * 80 + 4 * 4, 3)
+
+
+def _luminance(rgb: np.ndarray) -> np.ndarray:
+    """WCAG relative luminance of sRGB uint8 colours."""
+    c = rgb.astype(np.float64) / 255.0
+    lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    return lin @ np.array([0.2126, 0.7152, 0.0722])
+
+
+def _caption_region(img: np.ndarray, ov: np.ndarray) -> tuple[int, int, int, int]:
+    """Bounding box (x0, y0, x1, y1) of the pixels the title changed in the top quarter of the image."""
+    h = img.shape[0] // 4
+    ys, xs = np.nonzero((ov[:h] != img[:h]).any(axis=2))
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def test_the_caption_is_drawn_on_a_filled_box_with_high_contrast():
+    # a busy photo-like background: random colour noise, where an outlined caption cannot be read
+    img = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    ov = draw_pose_overlay(img, K, title="frame 17  ADD 12.3 mm  PCK@5 0.82")
+    x0, y0, x1, y1 = _caption_region(img, ov)
+    box = ov[y0:y1, x0:x1].reshape(-1, 3)
+    colours, counts = np.unique(box, axis=0, return_counts=True)
+    background = colours[np.argmax(counts)]
+    assert counts.max() / len(box) >= 0.6  # the box is filled with one colour (no photo shows through)
+    lum = _luminance(box)
+    text = box[np.argmax(np.abs(lum - _luminance(background[None])[0]))]  # the glyphs' colour
+    l_hi, l_lo = sorted((_luminance(text[None])[0], _luminance(background[None])[0]), reverse=True)
+    assert (l_hi + 0.05) / (l_lo + 0.05) >= 7.0  # WCAG AAA contrast between the glyphs and the box
+    # the glyphs are really drawn: at least 5 % of the box is close to the text colour
+    assert (np.abs(box.astype(int) - text.astype(int)).max(axis=1) <= 40).mean() >= 0.05
+    # and the box is no bigger than the caption needs: a single line at the top
+    assert y1 - y0 <= 40 and x1 - x0 <= 640
+
+
+def test_the_caption_box_leaves_the_rest_of_the_image_alone():
+    img = np.random.default_rng(1).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    ov = draw_pose_overlay(img, K, title="x")
+    x0, y0, x1, y1 = _caption_region(img, ov)
+    outside = np.ones(img.shape[:2], bool)
+    outside[y0:y1, x0:x1] = False
+    assert np.array_equal(ov[outside], img[outside])

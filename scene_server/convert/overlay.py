@@ -31,6 +31,11 @@ GREEN = (0, 255, 0)
 RED = (255, 40, 40)
 YELLOW = (255, 220, 0)
 CYAN = (0, 220, 255)
+# Captions: white glyphs on an opaque near-black box (contrast ratio about 18:1), readable over any photo. An
+# outline around the glyphs instead (3 px of black under 1 px of white) swamps the strokes at small sizes.
+CAPTION_TEXT = (255, 255, 255)
+CAPTION_BOX = (20, 20, 20)
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
 def _fixed(pts: np.ndarray) -> np.ndarray:
@@ -171,10 +176,26 @@ def draw_pose_overlay(
         out = draw_keypoints(out, uv, RED, 3.0, labels, cov, sigma)
     if title:
         fs = 0.45 * float(np.clip(w / 640.0, 0.5, 2.0))  # readable on small renders and large photos alike
-        org = (4, int(6 + 22 * fs))
-        cv2.putText(out, title, org, cv2.FONT_HERSHEY_SIMPLEX, fs, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, title, org, cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), 1, cv2.LINE_AA)
+        draw_caption(out, title, (0, 0), fs)
     return out
+
+
+def draw_caption(
+    image: np.ndarray, text: str, corner: tuple[int, int], scale: float, anchor: str = "top"
+) -> tuple[int, int, int, int]:
+    """Draw `text` in place on a filled CAPTION_BOX box whose top-left (anchor "top") or bottom-left ("bottom")
+    corner is `corner` = (x, y); returns the box (x0, y0, x1, y1), clipped to the image."""
+    thickness = max(1, int(round(scale * 2.2)))  # 1 px up to scale 0.68, then bolder for big photos
+    (tw, th), baseline = cv2.getTextSize(text, _FONT, scale, thickness)
+    pad = max(2, int(round(6 * scale)))
+    bw, bh = tw + 2 * pad, th + baseline + 2 * pad
+    x0 = corner[0]
+    y0 = corner[1] if anchor == "top" else corner[1] - bh
+    h, w = image.shape[:2]
+    box = (max(0, x0), max(0, y0), min(w, x0 + bw), min(h, y0 + bh))
+    image[box[1] : box[3], box[0] : box[2]] = CAPTION_BOX
+    cv2.putText(image, text, (x0 + pad, y0 + pad + th), _FONT, scale, CAPTION_TEXT, thickness, cv2.LINE_AA)
+    return box
 
 
 def contact_sheet(
@@ -204,10 +225,5 @@ def contact_sheet(
         y, x = pad + r * (th + pad), pad + c * (tile_width + pad)
         sheet[y : y + tile.shape[0], x : x + tile_width] = tile
         if labels is not None:
-            cv2.putText(
-                sheet, str(labels[i]), (x + 4, y + th - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3
-            )
-            cv2.putText(
-                sheet, str(labels[i]), (x + 4, y + th - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1
-            )
+            draw_caption(sheet, str(labels[i]), (x, y + th), 0.4, anchor="bottom")
     return sheet
