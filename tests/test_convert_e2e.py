@@ -188,28 +188,66 @@ def test_predict_batch_over_a_bop_scene_uses_each_images_camera(tiny, scene_serv
         np.testing.assert_array_equal(np.ravel(r["K"]), cams[str(int(f.stem))]["cam_K"])
 
 
-def test_predict_with_a_distorted_camera_undistorts_the_photo_first(tiny, scene_service, nn_service):
-    tmp = tiny["dir"]
-    image = sorted((tiny["ds"] / "test" / "000000" / "rgb").glob("*.png"))[1]
-    (tmp / "cam_dist.json").write_text(json.dumps({**CAM, "dist": [-0.2, 0.05, 0.0, 0.0, 0.0]}))
+# The photo is the lower-right 128x96 crop of a wide-angle sensor whose optical axis passes 60 px left of and 45 px
+# above it, barrel distortion k1 = -0.04: every keypoint of the kite frame below moves 7-13 px under the lens.
+KITE_CAM = {"K": [[140.0, 0.0, -60.0], [0.0, 140.0, -45.0], [0.0, 0.0, 1.0]], "width": 128, "height": 96,
+            "dist": [-0.04, 0.0, 0.0, 0.0, 0.0]}  # fmt: skip
+CV_CRIT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
+
+def _lens(uv: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Pinhole pixels -> where the lens puts them (OpenCV's model, applied here with cv2 directly)."""
+    rays = np.linalg.solve(K, np.column_stack([uv, np.ones(len(uv))]).T).T
+    return cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+
+
+def _through_the_lens(image: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """The photo the distorted camera takes of a pinhole image: each distorted pixel samples the pinhole image
+    where cv2.undistortPoints puts it."""
+    h, w = image.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    pts = np.stack([xx.ravel(), yy.ravel()], 1).reshape(-1, 1, 2)
+    src = cv2.undistortPoints(pts, K, dist, R=None, P=K, criteria=CV_CRIT).reshape(h, w, 2).astype(np.float32)
+    return cv2.remap(image, src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def test_predict_with_a_distorted_camera_undistorts_the_photo_first(tmp_path, scene_service, nn_service):
+    # A net that localises (the tiny net of the `tiny` fixture does not: a resampled photo moves its outputs by
+    # tens of px), trained in a few seconds on procedural kite frames with coloured corner discs
+    # (tests/_strong_kite.py); a held-out kite frame, photographed through the lens with cv2.
+    from _strong_kite import train_kite_net
+    from nn_synth import SHAPE, synth_frames
+
+    from scene_server.generate.keypoints_file import load_keypoints
+
+    xyz = np.column_stack([SHAPE * 0.05, np.zeros(4)])  # the kite, flat, 10 cm across (m)
+    trimesh.Trimesh(xyz, [[0, 1, 2], [0, 2, 3]]).export(tmp_path / "kite.ply")
+    ks = load_keypoints(_keypoint_file(tmp_path / "kp.json", tmp_path / "kite.ply", xyz, "m", "manual"))
+    tr = train_kite_net((96, 128), keypoints_sha256=ks.sha256, keypoint_names=ks.names)
+    model = tr.save(tmp_path / "kite.ckpt")
+    K, dist = np.array(KITE_CAM["K"]), np.array(KITE_CAM["dist"])
+    frame = synth_frames(1, seed=11, hw=(96, 128))[0]
+    photo = _through_the_lens(frame.image, K, dist)
+    cv2.imwrite(str(tmp_path / "photo.png"), photo[:, :, ::-1])
+    (tmp_path / "cam.json").write_text(json.dumps(KITE_CAM))
     out = _keyloc(
-        "predict", "--model", str(tiny["model"]), "--image", str(image), "--camera", str(tmp / "cam_dist.json"),
-        "--keypoints", str(tiny["kp"]), "--out", str(tmp / "dist.json"), "--min-score", "0", "--json",
-        "--scene", scene_service, "--nn", nn_service,
+        "predict", "--model", str(model), "--image", str(tmp_path / "photo.png"), "--camera",
+        str(tmp_path / "cam.json"), "--keypoints", str(tmp_path / "kp.json"), "--out", str(tmp_path / "r.json"),
+        "--mc", "1", "--min-score", "0", "--json", "--scene", scene_service, "--nn", nn_service,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
     r = json.loads(out.stdout)
     assert r["image_frame"] == "undistorted" and r["timing_ms"]["undistort"] > 0
-    # PnP ran with the pinhole K on the undistorted keypoints
+    # The keypoints are where cv2.undistortPoints puts the lens image of the ground truth, to the net's accuracy
+    # (measured 1.1 px at most), nowhere near where the lens put them (7-13 px away: a pipeline that skipped the
+    # undistortion would report those, the net follows the discs).
+    seen = _lens(frame.uv, K, dist)
+    want = cv2.undistortPoints(seen.reshape(-1, 1, 2), K, dist, R=None, P=K, criteria=CV_CRIT).reshape(-1, 2)
+    assert np.linalg.norm(seen - want, axis=1).min() > 7.0
     uv = np.array([k["uv"] for k in r["keypoints"]])
-    from scene_server.generate.keypoints_file import load_keypoints
-
-    ref = solve_pnp(
-        load_keypoints(tiny["kp"]).xyz,
-        uv,
-        np.array(CAM["K"]),
-        cov=np.array([k["cov"] for k in r["keypoints"]]),
-    )
+    assert np.linalg.norm(uv - want, axis=1).max() < 3.0, uv - want
+    # PnP ran with the pinhole K on those undistorted keypoints
+    ref = solve_pnp(ks.xyz, uv, K, cov=np.array([k["cov"] for k in r["keypoints"]]))
     np.testing.assert_allclose(r["pose"]["t"], ref.t, atol=1e-9)
 
 
