@@ -51,7 +51,13 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from scene_server.generate.keypoints_file import save_keypoints
-    from scene_server.generate.seed import SeedError, import_keypoints, read_kpts3d_json, seed_keypoints
+    from scene_server.generate.seed import (
+        SeedError,
+        import_keypoints,
+        keypoint_spread,
+        read_kpts3d_json,
+        seed_keypoints,
+    )
     from scene_server.mesh import MeshLoadError, check_plausible_size, load_mesh
 
     try:
@@ -88,4 +94,9 @@ def run(args) -> int:
     path = save_keypoints(ks, args.out)
     sources = sorted({k.source for k in ks.keypoints})
     print(f"wrote {path}: {len(ks.keypoints)} keypoints ({', '.join(sources)}), sha256 {ks.sha256}")
+    sp = keypoint_spread(ks.xyz, lm.diameter)
+    print(
+        f"spread: span {sp['span_m']:.4g} m ({100 * sp['span_fraction']:.0f} % of the diameter), "
+        f"RMS radius {sp['rms_radius_m']:.4g} m ({100 * sp['rms_radius_fraction']:.0f} %)"
+    )
     return 0

@@ -217,3 +217,54 @@ def test_the_plausible_range_is_stated_once_in_mesh_py():
     assert mesh.PLAUSIBLE_DIAMETER_M == (1e-3, 20.0)
     assert mesh.implausible_size(0.999e-3, "m") and mesh.implausible_size(20.001, "m")
     assert mesh.implausible_size(1e-3, "m") is None and mesh.implausible_size(20.0, "m") is None
+
+
+# ------------------------------------------------------------- detector picks spread over the object (PnP)
+
+
+def _span(xyz: np.ndarray) -> float:
+    return float(np.linalg.norm(xyz[:, None] - xyz[None], axis=-1).max())
+
+
+@pytest.fixture(scope="module")
+def lmo_driller(shared_data):
+    """LM-O's driller (obj_000008, vertex-coloured, 26 cm): the doh detector put every pick on its front end."""
+    return load_mesh(shared_data / "lmo_bop_subset" / "models" / "obj_000008.ply")
+
+
+@pytest.mark.parametrize("method", ["orb", "sift", "surf"])
+def test_detector_picks_span_at_least_half_the_diameter_on_a_real_object(lmo_driller, renderer, method):
+    ks = seed_keypoints(lmo_driller, method, 12, seed=0, views=24, renderer=renderer)
+    assert all(k.source in (method, "doh") for k in ks.keypoints)  # detections, not the fps top-up
+    assert _span(ks.xyz) >= 0.5 * lmo_driller.diameter, _span(ks.xyz) / lmo_driller.diameter
+
+
+def test_keypoint_spread_reports_span_and_rms_radius():
+    from scene_server.generate.seed import keypoint_spread
+
+    xyz = np.array([[0.0, 0, 0], [0.3, 0, 0], [0.0, 0.4, 0], [0.3, 0.4, 0]])  # a 0.3 x 0.4 m rectangle
+    s = keypoint_spread(xyz, diameter=1.0)
+    assert s["span_m"] == pytest.approx(0.5) and s["span_fraction"] == pytest.approx(0.5)
+    assert s["rms_radius_m"] == pytest.approx(0.25)  # every corner is 0.25 m from the centre
+
+
+def test_keyloc_seed_prints_the_spread(box_mesh, tmp_path, capsys):
+    from clients.cli import main
+
+    rc = main(["seed", "--mesh", box_mesh.path, "--method", "fps", "-n", "6", "--views", "4",
+               "--out", str(tmp_path / "kp.json")])  # fmt: skip
+    out = capsys.readouterr().out
+    ks = load_keypoints(tmp_path / "kp.json", box_mesh)
+    pct = 100 * _span(ks.xyz) / box_mesh.diameter
+    assert rc == 0 and f"span {_span(ks.xyz):.4g} m ({pct:.0f} % of the diameter)" in out
+
+
+def test_the_seed_op_reports_the_spread(box_mesh, scene_service):
+    from protocol.client import Client
+
+    with Client(scene_service) as c:
+        mesh_id = c.call("load_mesh", {"path": box_mesh.path})[0]["mesh_id"]
+        r = c.call("seed", {"mesh_id": mesh_id, "method": "fps", "n": 5, "views": 4}, timeout_s=120)[0]
+    xyz = np.array([k["xyz"] for k in r["keypoints"]["keypoints"]])
+    assert r["spread"]["span_m"] == pytest.approx(_span(xyz))
+    assert r["spread"]["span_fraction"] == pytest.approx(_span(xyz) / box_mesh.diameter)

@@ -254,7 +254,7 @@ class GenerateOps:
 
     def seed(self, args: dict, buffers: dict) -> tuple[dict, dict]:
         from scene_server.generate.keypoints_file import save_keypoints
-        from scene_server.generate.seed import METHODS, VIEW_SIZE, SeedError, seed_keypoints
+        from scene_server.generate.seed import METHODS, VIEW_SIZE, SeedError, keypoint_spread, seed_keypoints
 
         _, lm = self.mesh(args)
         method = V.get_str(args, "method", choices=METHODS)
@@ -281,7 +281,12 @@ class GenerateOps:
             raise OpError("bad_request", str(e), "min_spacing_m" if "spacing" in str(e) else "n") from None
         if out_path:
             save_keypoints(ks, out_path)
-        return {"keypoints": ks.to_json(), "warnings": ks.warnings, "path": out_path}, {}
+        return {
+            "keypoints": ks.to_json(),
+            "warnings": ks.warnings,
+            "path": out_path,
+            "spread": keypoint_spread(ks.xyz, lm.diameter),
+        }, {}
 
 
 def register(svc: Service, state: SceneState) -> None:

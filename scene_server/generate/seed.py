@@ -14,13 +14,21 @@ looking at the centre, 480x480 px, f = 500 px, at the distance where the boundin
 - `orb`, `sift`: OpenCV detectors on the V rendered views (textured, lit by a headlight plus ambient light),
   lifted to 3D by raycasting each keypoint's pixel. Detections within 2 px of the mask boundary, or within 2 px
   of a depth step larger than 1 % of the diameter, are dropped (silhouette and crease edges are unstable).
-  The strongest responses are taken first, with the spacing rule.
+  Picks are spread over the object (PnP is poorly conditioned by clustered points; the strongest responses alone
+  can all lie on one textured end): the candidates are split into N regions around N farthest-point centres
+  (the first at the strongest detection), and each round takes, region by region, the strongest remaining
+  candidate of each region that keeps the spacing rule. Should the picks still span less than half the mesh
+  diameter while two candidates lie that far apart, the two weakest picks make way for that farthest pair.
 - `surf`: OpenCV's SURF when `cv2.xfeatures2d.SURF_create` works (pip's opencv lacks xfeatures2d; contrib
   builds raise without OPENCV_ENABLE_NONFREE); otherwise the determinant-of-Hessian detector SURF approximates
   (scikit-image `hessian_matrix_det`, box-filter approximation as in SURF, 3 scales), with `source: "doh"`.
 - A detector that finds fewer than N usable points (a textureless mesh) is topped up with `fps` points, which
   keep `source: "fps"`, and a warning says so.
 - `imported`: a given 3D list (metres), snapped to the closest surface point (warning with the largest snap).
+
+`keypoint_spread` measures a set: its span (largest distance between two keypoints) and RMS radius about the
+centroid, in metres and as fractions of the diameter; the seed op and `keyloc seed` report it, and a detector set
+spanning under half the diameter comes with a warning.
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ VIEW_SIZE = 480
 VIEW_F = 500.0
 EDGE_PX = 2
 DEPTH_STEP_FRAC = 0.01
+MIN_SPAN_FRACTION = 0.5  # detector picks should span at least this fraction of the diameter (where possible)
 
 
 class SeedError(ValueError):
@@ -134,6 +143,74 @@ def farthest_point_sampling(points: np.ndarray, n: int, start: int, chosen=None)
         taken.append(start)
         d = np.minimum(d, np.linalg.norm(points - points[start], axis=1))
         start = int(np.argmax(d))
+    return taken
+
+
+def _pairwise_max(x: np.ndarray) -> tuple[float, int, int]:
+    """(distance, i, j) of the farthest pair of points x (N, 3), exact (over the convex hull's vertices)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    idx = np.arange(len(x))
+    if len(x) > 4:
+        try:
+            idx = ConvexHull(x).vertices
+        except QhullError:  # flat or degenerate: all pairs (a few thousand points at most)
+            pass
+    p = x[idx]
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    i, j = np.unravel_index(int(np.argmax(d)), d.shape)
+    return float(d[i, j]), int(idx[i]), int(idx[j])
+
+
+def keypoint_spread(xyz: np.ndarray, diameter: float) -> dict:
+    """How far a keypoint set spreads over the object: `span_m` (the largest distance between two keypoints),
+    `rms_radius_m` (RMS distance from their centroid), and both as fractions of the mesh diameter."""
+    x = np.asarray(xyz, np.float64).reshape(-1, 3)
+    span = _pairwise_max(x)[0] if len(x) > 1 else 0.0
+    rms = float(np.sqrt(((x - x.mean(axis=0)) ** 2).sum(axis=1).mean())) if len(x) else 0.0
+    return {
+        "span_m": span,
+        "span_fraction": span / diameter if diameter > 0 else 0.0,
+        "rms_radius_m": rms,
+        "rms_radius_fraction": rms / diameter if diameter > 0 else 0.0,
+    }
+
+
+def spread_picks(
+    points: np.ndarray, response: np.ndarray, n: int, spacing: float, diameter: float
+) -> list[int]:
+    """Indices of up to n candidates, strong and spread over the object (module docstring: regions around n
+    farthest-point centres, the strongest spaced candidate of each region per round; the farthest candidate pair
+    swapped in when the picks span under MIN_SPAN_FRACTION of the diameter)."""
+    order = np.argsort(-response, kind="stable")
+    if len(points) <= n:
+        return greedy_spaced(points, order, n, spacing)
+    centres = farthest_point_sampling(points, n, int(order[0]))
+    region = np.argmin(np.linalg.norm(points[:, None] - points[centres][None], axis=-1), axis=1)
+    queues = [[int(i) for i in order if region[i] == r] for r in range(len(centres))]
+    taken: list[int] = []
+    ref = np.zeros((0, 3))
+    while len(taken) < n and any(queues):
+        progressed = False
+        # regions in the order of their best remaining response
+        for q in sorted((q for q in queues if q), key=lambda q: -response[q[0]]):
+            while q:
+                i = q.pop(0)
+                if not len(ref) or np.min(np.linalg.norm(ref - points[i], axis=1)) >= spacing:
+                    taken.append(i)
+                    ref = np.vstack([ref, points[i]])
+                    progressed = True
+                    break
+            if len(taken) == n:
+                break
+        if not progressed:
+            break
+    if len(taken) >= 2 and _pairwise_max(points[taken])[0] < MIN_SPAN_FRACTION * diameter:
+        far, a, b = _pairwise_max(points)
+        if far >= MIN_SPAN_FRACTION * diameter:
+            keep = sorted(taken, key=lambda i: -response[i])[: max(0, len(taken) - 2)]
+            kept = [i for i in keep if min(np.linalg.norm(points[i] - points[[a, b]], axis=1)) >= spacing]
+            taken = [a, b, *kept]
     return taken
 
 
@@ -271,8 +348,16 @@ def seed_keypoints(
         finally:
             if own_renderer:
                 renderer.close()
-        idx = greedy_spaced(cx, np.argsort(-cr, kind="stable"), n, spacing)
+        idx = spread_picks(cx, cr, n, spacing, loaded.diameter)
         xyz, normals, sources = cx[idx], cn[idx], [source] * len(idx)
+        if len(idx) >= 2:
+            got = keypoint_spread(xyz, loaded.diameter)["span_fraction"]
+            if got < MIN_SPAN_FRACTION:
+                allowed = _pairwise_max(cx)[0] / loaded.diameter
+                warnings.append(
+                    f"{method}: the detections span only {100 * got:.0f} % of the diameter (all candidates: "
+                    f"{100 * allowed:.0f} %); clustered keypoints condition PnP badly, consider fps or more views"
+                )
         if len(idx) < n:
             top = farthest_point_sampling(pts, n - len(idx), 0, chosen=xyz if len(xyz) else None)
             warnings.append(
