@@ -1,26 +1,27 @@
-"""keyloc demo [--minutes M] [--out DIR] [--scene EP --nn EP]
+"""keyloc demo [--minutes M] [--out DIR] [--scene EP [EP ...] --nn EP]
 
-The main job end to end on the bundled default object (scene_server/assets), from nothing but its CAD model and
-a camera:
+The main job end to end on the bundled default object (scene_server/assets), from nothing but its CAD model and a
+camera, with the two-stage estimator (docs/guide/demo.md):
 
-1. services: both started on loopback (or reached at --scene/--nn), one thread each (protocol/threads.py);
-2. Generate (scene service ops load_mesh, seed): the trained keypoint set by farthest-point sampling (fps), and
-   a surf set (the determinant-of-Hessian detector where OpenCV lacks SURF) drawn beside it for display;
-3. Control (clients/stream.py): randomized frames rendered and streamed into training (train_frame) for
-   --minutes, with the live progress line; then a checkpoint and the loss curve;
-4. Convert: a held-out set rendered with another seed and more occluders (scene_server/control/generate.py), a
-   calibration split with a third seed on which the covariance scale is fitted (nn_server/uncertainty/
-   calibration.py), then `keyloc evaluate` (MC-dropout predict, PnP, every metric of the scoring library);
-5. DIR (default runs/demo-<UTC time>/): report.md, metrics.json, the plots and an overlay contact sheet, plus
-   the evaluation's own report in DIR/evaluation/. A short summary table and the path are printed.
+1. services: an NN service and one scene service per core, on loopback (or --scene/--nn);
+2. Generate (scene service: load_mesh, seed): the trained keypoint set by farthest-point sampling, and a surf set
+   (the determinant-of-Hessian detector where OpenCV lacks SURF) drawn beside it for display;
+3. Control: the scene services render the view pool (render_pool; render once, composite many), then a
+   held-out set (occluders in 60 % of the frames) and a validation set, with other seeds;
+4. the NN service trains the localiser and the crop keypoint network in parallel from the pool for --minutes
+   (train_start; each stage on its own core, the learning rate following the wall clock);
+5. on the validation set (never the held-out one): the keypoint decoder and the refine pass are chosen and the
+   covariance scale is calibrated, then stored in the checkpoint;
+6. Convert: `keyloc evaluate` on the held-out set (localiser -> crop -> MC dropout -> RANSAC + LM PnP; no ground
+   truth), every metric of the scoring library;
+7. DIR (default runs/demo-<UTC time>/): report.md, metrics.json, plots, an overlay contact sheet, the model.
 
-Thread counts are set for a shared 2-core machine (KEYLOC_THREADS=1, torch 1 thread, LP_NUM_THREADS=1).
+Thread counts are set for a shared machine (KEYLOC_THREADS=1: torch, OpenMP and llvmpipe one thread each).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -29,62 +30,41 @@ import sys
 import time
 from pathlib import Path
 
-# The renderer already randomizes pose, position and scale, so the trainer's extra affine jitter is switched off:
-# in a few minutes of CPU training it only slows learning down (photometric augmentation stays on).
-NO_GEOMETRIC = {"rotate_deg": 0.0, "scale": [1.0, 1.0], "translate": 0.0}
 # Network presets: the default is sized for a 2-core CPU and a few minutes of training; tiny is for tests.
 NETS = {
-    "default": {
-        "model_config": {"name": "hourglass", "features": 48, "depth": 4, "dropout_p": 0.1},
-        "input": {"height": 192, "width": 256, "mode": "full"},
-        "heatmap": {"stride": 4, "sigma_px": 8.0},
-        "train": {
-            "lr": 2e-3,
-            "batch_size": 8,
-            "warmup_steps": 20,
-            "grad_clip": 10.0,
-            "geometric": NO_GEOMETRIC,
-        },
-        "stream": {"ring_capacity": 384, "min_fill": 32, "fresh_max": 0.5, "intake_max": 8},
-    },
+    "default": {"pool": 4800, "two_stage": {}},
     "tiny": {
-        "model_config": {"name": "hourglass", "features": 32, "depth": 3, "dropout_p": 0.1},
-        "input": {"height": 96, "width": 128, "mode": "full"},
-        "heatmap": {"stride": 4, "sigma_px": 8.0},
-        "train": {
-            "lr": 3e-3,
-            "batch_size": 8,
-            "warmup_steps": 10,
-            "grad_clip": 10.0,
-            "geometric": NO_GEOMETRIC,
+        "pool": 640,
+        "two_stage": {
+            "crop_size": 64,
+            "localizer_hw": [60, 80],
+            "keypoint_model": {"name": "cropnet", "stem": 16, "widths": [16, 32, 48], "decoder": 24},
+            "localizer_model": {"name": "centernet", "stem": 8, "widths": [12, 24, 32], "decoder": 16},
         },
-        "stream": {"ring_capacity": 256, "min_fill": 16, "fresh_max": 0.5, "intake_max": 8},
     },
 }
-GOALS = {"pck5_visible": 0.9, "add_0.1d": 0.8}
+GOALS = {"pck5_visible": 0.95, "add_0.1d": 0.9, "minutes_total": 10.0}
+DECODERS = ("dark", "local")
 
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "demo",
-        help="the main job end to end on the bundled object: seed, stream-train, evaluate, report",
+        help="the main job end to end on the bundled object: seed, pool, train both stages, evaluate, report",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--minutes", type=float, default=7.0, help="training budget in minutes (default 7)")
+    p.add_argument("--minutes", type=float, default=6.0, help="training budget in minutes (default 6)")
     p.add_argument("--out", default=None, help="output folder (default runs/demo-<UTC time>/)")
     p.add_argument("--net", choices=sorted(NETS), default="default", help="network preset (default: default)")
-    p.add_argument(
-        "-n", "--n-keypoints", dest="keypoints", type=int, default=10, help="keypoints to seed (default 10)"
-    )
-    p.add_argument("--heldout", type=int, default=50, help="held-out frames (default 50)")
-    p.add_argument("--calib", type=int, default=30, help="calibration frames (default 30)")
+    p.add_argument("-n", "--n-keypoints", dest="keypoints", type=int, default=10, help="keypoints to seed")
+    p.add_argument("--pool", type=int, default=None, help="views in the pool (default: the preset's)")
+    p.add_argument("--heldout", type=int, default=200, help="held-out frames (default 200)")
+    p.add_argument("--validation", type=int, default=100, help="validation frames (default 100)")
     p.add_argument("--mc", type=int, default=20, help="MC-dropout passes t (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="base seed (pool; held-out +1000, validation +2000)")
     p.add_argument(
-        "--seed", type=int, default=0, help="base seed (training frames; held-out +1000, calib +2000)"
-    )
-    p.add_argument(
-        "--workers", type=int, default=1, help="scene worker processes streaming frames (default 1)"
+        "--workers", type=int, default=None, help="scene services to start (default: one per core)"
     )
     p.add_argument(
         "--rotation",
@@ -92,16 +72,16 @@ def add_parser(subparsers) -> None:
         default="upright",
         help="object orientations: upright (seen from 10-80 deg above its base, any azimuth; default) or so3",
     )
-    p.add_argument("--pnp", default="ransac+epnp_iterative", help="PnP spec (default ransac+epnp_iterative)")
+    p.add_argument("--backgrounds", default=None, help="folder of background photos for the composites")
     p.add_argument("--mesh", default=None, help="another mesh instead of the bundled object")
     p.add_argument("--camera", default=None, help="another camera file instead of the bundled one")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--scene", default=None, help="scene_server endpoint (default: start one on loopback)")
+    p.add_argument("--scene", nargs="+", default=None, help="scene_server endpoints (default: start them)")
     p.add_argument("--nn", default=None, help="nn_server endpoint (default: start one on loopback)")
     p.set_defaults(func=run)
 
 
-# ---------------------------------------------------------------------------------------------- helpers
+# ---------------------------------------------------------------------------------------------- set-up
 
 
 def set_threads() -> None:
@@ -126,13 +106,13 @@ def machine_info() -> dict:
     except OSError:
         pass
     try:
-        load = os.getloadavg()
+        load = list(os.getloadavg())
     except OSError:
         load = None
     return {
         "cpu": model,
         "cpu_count": os.cpu_count(),
-        "load_avg_at_start": list(load) if load else None,
+        "load_avg_at_start": load,
         "python": platform.python_version(),
         "platform": platform.platform(),
         "threads": os.environ.get("KEYLOC_THREADS"),
@@ -141,8 +121,10 @@ def machine_info() -> dict:
 
 def demo_config(camera, rotation: str = "upright", heldout: bool = False):
     """The randomization of the demo: the camera's intrinsics, the object 0.25-0.4 m away, upright (a table-top
-    view: camera 10-80 deg above the object's base plane, any azimuth) or uniform on SO(3), procedural
-    backgrounds (no files needed), distractors; the held-out set has occluders in 60 % of its frames."""
+    view: camera 10-80 deg above the object's base plane, any azimuth) or uniform on SO(3), fully in view,
+    procedural backgrounds, distractors; the held-out and validation sets have occluders in 60 % of frames."""
+    import dataclasses
+
     from scene_server.control.randomize import RandomizationConfig
 
     K = camera.K
@@ -156,126 +138,229 @@ def demo_config(camera, rotation: str = "upright", heldout: bool = False):
         distance_range_m=(0.25, 0.4),
         rotation_mode=rotation,
     )
-    if heldout:
-        cfg = dataclasses.replace(cfg, occluder_probability=0.6)
-    return cfg
+    return dataclasses.replace(cfg, occluder_probability=0.6) if heldout else cfg
 
 
-def mean_training_uv(cfg, seed: int, n_frames: int, kp_xyz) -> object:
-    """[K, 2] mean GT location of each keypoint over the streamed frames 0..n-1 where it lies in the image:
-    the constant predictor's guess. Exact without rendering (renders are pinhole: GT uv = K (R x + t))."""
+class Log:
+    def __init__(self) -> None:
+        self.t0 = time.monotonic()
+        self.timing: dict[str, float] = {}
+        self._mark = self.t0
+
+    def __call__(self, msg: str) -> None:
+        print(f"[demo {time.monotonic() - self.t0:5.0f} s] {msg}", file=sys.stderr, flush=True)
+
+    def step(self, name: str) -> None:
+        now = time.monotonic()
+        self.timing[name] = now - self._mark
+        self._mark = now
+
+
+# ---------------------------------------------------------------------------------------------- stages
+
+
+def seed_keypoints(scene, mesh_path: Path, camera, out: Path, n: int, seed: int, log) -> tuple:
+    """fps (trained) and surf (display) keypoint sets by the scene service, and keypoints.png."""
     import numpy as np
 
-    from scene_server.camera import project
-    from scene_server.control.randomize import sample_frame
+    from clients.demo_report import keypoints_figure
+    from scene_server.convert.pipeline import load_keypoint_set
 
-    s = np.zeros((len(kp_xyz), 2))
-    c = np.zeros(len(kp_xyz))
-    for i in range(max(1, n_frames)):
-        fp = sample_frame(cfg, seed, i)
-        R, t = fp.pose()
-        uv, z = project(kp_xyz, fp.K_array(), R, t)
-        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= fp.width) & (uv[:, 1] >= 0) & (uv[:, 1] <= fp.height)
-        s[ok] += uv[ok]
-        c[ok] += 1
-    return s / np.maximum(c, 1)[:, None]
-
-
-def keypoints_figure(scene, mesh_id: str, camera, sets: dict, path: Path) -> Path:
-    """The object rendered by the scene service with each keypoint set drawn over it (two views)."""
-    import cv2
-    import numpy as np
-
-    from scene_server.control.randomize import axis_angle_to_matrix
-
-    K = camera.K
-    tiles = []
-    for axis, angle in (((1.0, 0.4, 0.2), 2.3), ((-0.3, 1.0, 0.5), 2.6)):
-        a = np.asarray(axis) / np.linalg.norm(axis)
-        R = axis_angle_to_matrix(a, angle)
-        t = np.array([0.0, 0.0, 0.32])
-        args = {
-            "mesh_id": mesh_id,
-            "R": R.tolist(),
-            "t": t.tolist(),
-            "K": K.tolist(),
-            "width": camera.width,
-            "height": camera.height,
-            "options": {"ambient": [0.5, 0.5, 0.5], "bg_color": [235, 235, 235], "antialias": True},
-        }
-        _, bufs = scene.call("render", args, timeout_s=60)
-        img = np.ascontiguousarray(bufs["rgb"]).copy()
-        for (_name, xyz), colour, marker in zip(
-            sets.items(), ((220, 30, 30), (20, 90, 230)), (cv2.MARKER_SQUARE, cv2.MARKER_TILTED_CROSS)
-        ):
-            res, pbufs = scene.call(
-                "project",
-                {
-                    "mesh_id": mesh_id,
-                    "R": R.tolist(),
-                    "t": t.tolist(),
-                    "K": K.tolist(),
-                    "width": camera.width,
-                    "height": camera.height,
-                },
-                {"points": np.ascontiguousarray(xyz, np.float64)},
-                timeout_s=60,
-            )
-            uv, vis = pbufs["uv"], pbufs["vis"]
-            for (u, v), code in zip(uv, vis):
-                if not np.all(np.isfinite([u, v])):
-                    continue
-                thick = 2 if code == 3 else 1  # visible: bold; hidden: thin
-                cv2.drawMarker(img, (int(round(u)), int(round(v))), colour, marker, 12, thick, cv2.LINE_AA)
-        tiles.append(img)
-    sheet = np.hstack(tiles)
-    y = 22
-    for (name, _), colour in zip(sets.items(), ((220, 30, 30), (20, 90, 230))):
-        cv2.putText(sheet, name, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.6, colour, 2, cv2.LINE_AA)
-        y += 24
-    cv2.imwrite(str(path), sheet[:, :, ::-1])
-    return path
+    mesh_info, _ = scene.call("load_mesh", {"path": str(mesh_path), "units": "auto"}, timeout_s=120)
+    mesh_id = mesh_info["mesh_id"]
+    kp_path, surf_path = out / "keypoints_fps.json", out / "keypoints_surf.json"
+    seeded = {}
+    for method, path in (("fps", kp_path), ("surf", surf_path)):
+        args = {"mesh_id": mesh_id, "method": method, "n": n, "seed": seed, "out": str(path)}
+        seeded[method], _ = scene.call("seed", args, timeout_s=300)
+        for w in seeded[method].get("warnings") or []:
+            log(f"seed {method}: {w}")
+    keypoints = load_keypoint_set(kp_path)
+    surf_xyz = np.array([k["xyz"] for k in seeded["surf"]["keypoints"]["keypoints"]], np.float64)
+    surf_source = sorted({k["source"] for k in seeded["surf"]["keypoints"]["keypoints"]})
+    sets = {"fps (trained)": keypoints.xyz, f"{'/'.join(surf_source)} (display)": surf_xyz}
+    keypoints_figure(scene, mesh_id, camera, sets, out / "keypoints.png")
+    return kp_path, surf_path, keypoints, surf_source
 
 
-def write_calibration(model_path: Path, calibration: dict) -> None:
-    """Store the fitted covariance calibration in the checkpoint (atomic rewrite through nn_server.checkpoint)."""
+def render_data(
+    args, scene_eps: list[str], mesh_path: Path, kp_path: Path, camera, out: Path, n_pool: int, log
+):
+    """The view pool through the scene services, then the held-out and validation sets."""
+    from clients.cmd_pool import render_pool
+    from scene_server.control.generate import generate
+
+    cfg = demo_config(camera, args.rotation)
+    s = render_pool(
+        str(mesh_path), str(kp_path), n_pool, str(out / "pool"), seed=args.seed, config=cfg,
+        scene=scene_eps, progress=not args.no_progress,
+    )  # fmt: skip
+    log(
+        f"pool: {s['n_views']} views at {s['views_per_s']:.0f} views/s through {len(scene_eps)} scene services"
+    )
+    held_cfg = demo_config(camera, args.rotation, heldout=True)
+    for d, n, seed in ((out / "heldout", args.heldout, args.seed + 1000), (out / "validation", args.validation, args.seed + 2000)):  # fmt: skip
+        generate(
+            str(mesh_path), str(kp_path), n, str(d), seed=seed, config=held_cfg, split="test",
+            workers=max(1, len(scene_eps)), progress=not args.no_progress,
+        )  # fmt: skip
+    return cfg, held_cfg, s
+
+
+def train(nn, args, lm, kp_path: Path, model_path: Path, pool_dir: Path, net: dict, log) -> dict:
+    """Both stages on the NN service from the pool, for --minutes; returns the final train_status."""
+    from clients.stream import two_stage_config
+
+    kp_json = json.loads(kp_path.read_text())
+    nn.call("load", {"config": two_stage_config(kp_json, lm, net["two_stage"], args.seed)}, timeout_s=120)
+    start = {"source": "pool", "pool": str(pool_dir), "minutes": float(args.minutes)}
+    if args.backgrounds:
+        start["backgrounds"] = str(Path(args.backgrounds).resolve())
+    nn.call("train_start", start, timeout_s=120, wait_busy_s=60)
+    last = 0.0
+    while True:
+        time.sleep(1.0)
+        st, _ = nn.call("train_status", {}, timeout_s=10)
+        if st.get("error"):
+            raise RuntimeError(f"training failed on the NN service: {st['error']}")
+        now = time.monotonic()
+        if not args.no_progress and now - last > 1.0:
+            last = now
+            parts = [
+                f"{k} {v['step']} steps ({v['steps_per_s'] or 0:.2f}/s) loss {v['loss_ema'] or 0:.3g}"
+                for k, v in st["stages"].items()
+            ]
+            prog = max(v["progress"] for v in st["stages"].values())
+            sys.stderr.write("\r" + f"train {prog:4.0%} | " + " | ".join(parts) + "   ")
+            sys.stderr.flush()
+        if st.get("finished") and not st.get("training"):
+            break
+    if not args.no_progress:
+        sys.stderr.write("\n")
+    nn.call("save", {"path": str(model_path)}, timeout_s=120, wait_busy_s=60)
+    log(
+        "trained: "
+        + ", ".join(
+            f"{k} {v['step']} steps, data wait {v['data_wait_fraction']:.1%}" for k, v in st["stages"].items()
+        )
+    )
+    return st
+
+
+def rewrite_checkpoint(model_path: Path, calibration: dict | None = None, config: dict | None = None) -> None:
+    """Store the calibration and the chosen settings in the checkpoint (atomic, nn_server.checkpoint)."""
     import torch
 
     torch.set_num_threads(1)
     from nn_server import checkpoint as C
 
     ck = C.load_checkpoint(model_path)
-    ck["calibration"] = calibration
+    if calibration is not None:
+        ck["calibration"] = calibration
+    if config:
+        ck["two_stage"]["config"].update(config)
     C.save_checkpoint(model_path, ck)
 
 
-def calibrate(scene_ep, nn_ep, model_path: Path, keypoints, dataset_dir: Path, mc: int, log) -> dict:
-    """Fit the covariance scale of the NN service's default method on a calibration split (visible keypoints),
-    so that coverage at s = 1 matches the 2-D ideal 0.393 (nn_server/uncertainty/calibration.py)."""
+def run_predictions(scene_ep, nn_ep, model_path, keypoints, dataset_dir, mc: int, refine: bool, decoder: str):
+    """(per-frame records) of the full pipeline over a dataset: GT and predictions as arrays."""
     import numpy as np
 
-    from nn_server.uncertainty.calibration import fit_from_errors
     from scene_server.control.bop_reader import Dataset
     from scene_server.convert.pipeline import PredictConfig, Predictor
 
     ds = Dataset(dataset_dir, "test")
-    errs, covs, method = [], [], None
-    with Predictor(scene_ep, nn_ep, model_path, keypoints, PredictConfig(mc=mc)) as pr:
+    out = []
+    with Predictor(scene_ep, nn_ep, model_path, keypoints, PredictConfig(mc=mc, refine=refine)) as pr:
+        pr.nn_args = {"decoder": decoder}
         for s, i in ds.frames():
             fr = ds.frame(s, i)
+            img = ds.load_rgb(fr)
+            est = pr.estimate(img, fr.K, (img.shape[1], img.shape[0]))
             inst = fr.instances[0]
-            nn = pr.nn_predict(ds.load_rgb(fr))
-            method = (nn.get("covariance") or {}).get("method", method)
-            uv = np.array([k["uv"] for k in nn["keypoints"]], np.float64)
-            cov = np.array([k["cov"] for k in nn["keypoints"]], np.float64)
-            vis = np.asarray(inst.vis) == 3
-            errs.append(uv[vis] - inst.uv[vis])
-            covs.append(cov[vis])
-    err, cov = np.concatenate(errs), np.concatenate(covs)
-    cal = fit_from_errors(err, {method or "moments": cov}, t=mc)
-    write_calibration(model_path, cal.to_dict())
-    log(f"calibration: {method} covariances x {cal.scales[method or 'moments']:.3g} ({len(err)} keypoints)")
-    return {"method": method, **cal.to_dict()}
+            out.append(
+                {
+                    "frame": fr,
+                    "inst": inst,
+                    "est": est,
+                    "uv_gt": np.asarray(inst.uv),
+                    "vis": np.asarray(inst.vis),
+                }
+            )
+    return out
+
+
+def _pck5_add(records, lm) -> tuple[float, float]:
+    import numpy as np
+
+    from scene_server.convert.pose_error import add
+
+    e, ok = [], []
+    for r in records:
+        vis = r["vis"] == 3
+        e.append(
+            np.where(
+                np.isfinite(r["est"]["uv"][:, 0]), np.linalg.norm(r["est"]["uv"] - r["uv_gt"], axis=1), np.inf
+            )[vis]
+        )
+        p = r["est"]["pose"]
+        ok.append(
+            bool(p.get("success"))
+            and add(np.asarray(p["R"]), np.asarray(p["t"]), r["inst"].R, r["inst"].t, lm.mesh.vertices)
+            < 0.1 * lm.diameter
+        )
+    e = np.concatenate(e)
+    return float((e <= 5).mean()), float(np.mean(ok))
+
+
+def choose_and_calibrate(scene_ep, nn_ep, model_path, keypoints, val_dir, mc: int, lm, log) -> dict:
+    """Decoder and refine pass chosen on the validation set (t = 1), then the covariance scale fitted there
+    (t = mc, every in-frame keypoint: visible and occluded), all stored in the checkpoint."""
+    import numpy as np
+
+    from nn_server.uncertainty.calibration import fit_scale, ideal_coverage, mahalanobis_sq
+
+    scores = {}
+    for dec in DECODERS:
+        scores[dec] = _pck5_add(
+            run_predictions(scene_ep, nn_ep, model_path, keypoints, val_dir, 1, False, dec), lm
+        )
+    decoder = max(DECODERS, key=lambda d: scores[d][0])
+    with_refine = _pck5_add(
+        run_predictions(scene_ep, nn_ep, model_path, keypoints, val_dir, 1, True, decoder), lm
+    )
+    refine = with_refine[1] > scores[decoder][1]
+    log("validation (t = 1): " + ", ".join(f"{d}: PCK@5 {s[0]:.3f} ADD {s[1]:.3f}" for d, s in scores.items())
+        + f"; {decoder} + refine: ADD {with_refine[1]:.3f} -> decoder {decoder}, refine {'on' if refine else 'off'}")  # fmt: skip
+    rewrite_checkpoint(model_path, config={"decoder": decoder, "refine": bool(refine)})
+    recs = run_predictions(scene_ep, nn_ep, model_path, keypoints, val_dir, mc, refine, decoder)
+    err, cov, vis = [], [], []
+    for r in recs:
+        uv = r["est"]["uv"]
+        inf = (r["vis"] != 0) & np.isfinite(uv[:, 0])
+        err.append(uv[inf] - r["uv_gt"][inf])
+        cov.append(r["est"]["cov"][inf])
+        vis.append(r["vis"][inf])
+    err, cov, vis = np.concatenate(err), np.concatenate(cov), np.concatenate(vis)
+    d2 = mahalanobis_sq(err, cov) if len(err) else np.zeros(0)
+    if len(d2) == 0:
+        log("calibration: no keypoint found on the validation set (the localiser found nothing); scale 1")
+    k = fit_scale(d2) if len(d2) else 1.0
+    cal = {
+        "scales": {"softmax": k},
+        "target_s": 1.0,
+        "n_keypoints": int(len(d2)),
+        "t": int(mc),
+        "fitted_on": "validation split, every in-frame keypoint (visible and occluded)",
+        "coverage_s": [1.0, 2.0],
+        "ideal": ideal_coverage(np.array([1.0, 2.0])).tolist(),
+        "coverage_visible": [float((d2[vis == 3] <= k * s * s).mean()) for s in (1.0, 2.0)] if (vis == 3).any() else None,
+        "coverage_occluded": [float((d2[vis != 3] <= k * s * s).mean()) for s in (1.0, 2.0)] if (vis != 3).any() else None,
+    }  # fmt: skip
+    rewrite_checkpoint(model_path, calibration=cal)
+    log(f"calibration: softmax covariances x {k:.3g} on {len(d2)} validation keypoints")
+    return {"decoder": decoder, "refine": bool(refine), "validation": {d: {"pck5": s[0], "add": s[1]} for d, s in scores.items()},
+            "validation_refine": {"pck5": with_refine[0], "add": with_refine[1]}, "calibration": cal}  # fmt: skip
 
 
 def evaluate(args_list: list[str]) -> int:
@@ -289,344 +374,112 @@ def evaluate(args_list: list[str]) -> int:
     return int(ns.func(ns) or 0)
 
 
-def demo_numbers(eval_metrics: dict, heldout_dir: Path, constant_uv, width: int, height: int) -> dict:
-    """The demo's headline figures from the evaluation's per-target errors and the held-out ground truth."""
-    import numpy as np
-
-    from scene_server.control.bop_reader import Dataset
-    from scene_server.convert import keypoint_error as ke
-
-    run = next(iter(eval_metrics["runs"].values()))
-    agg, per = run["aggregate"], run["per_target"]
-    ds = Dataset(heldout_dir, "test")
-    e_all, vis_all, inf_all, e_const = [], [], [], []
-    for m in per:
-        fr = ds.frame(int(m["scene_id"]), int(m["im_id"]))
-        inst = next(i for i in fr.instances if i.gt_id == m["gt_id"])
-        err = np.array([np.inf if e is None else e for e in m["kp_err_px"]], np.float64)
-        e_all.append(err)
-        vis_all.append(np.asarray(inst.vis) == 3)
-        inf_all.append(ke.in_frame(inst.uv, width, height))
-        e_const.append(np.linalg.norm(constant_uv - inst.uv, axis=1))
-    e, vis, inf, ec = map(np.concatenate, (e_all, vis_all, inf_all, e_const))
-
-    def frac(x, mask, c):
-        return float((x[mask] <= c).mean()) if mask.any() else None
-
-    pck10 = frac(e, inf, 10.0)
-    pck10_c = frac(ec, inf, 10.0)
-    ps = agg["keypoints"]["precision_at_s"]
-    s_list = list(ps["s"])
-
-    def cov_at(s):
-        return ps["chi2"][s_list.index(s)] if ps["chi2"] is not None and s in s_list else None
-
-    err = agg["errors"]
-    return {
-        "n_frames": len(per),
-        "n_visible": int(vis.sum()),
-        "n_inframe": int(inf.sum()),
-        "pck5_visible": frac(e, vis, 5.0),
-        "pck5_inframe": frac(e, inf, 5.0),
-        "pck10_inframe": pck10,
-        "pck10_constant_inframe": pck10_c,
-        "pck10_ratio_to_constant": (pck10 / pck10_c) if pck10 is not None and pck10_c else None,
-        "add_0.1d": agg["recall"]["add_0.1d"],
-        "ad_0.1d": agg["recall"]["ad_0.1d"],
-        "5deg_5cm": agg["recall"]["5deg_5cm"],
-        "success_rate": agg["success_rate"],
-        "re_median_deg": err["re_deg"]["median"],
-        "te_median_mm": None if err["te_m"]["median"] is None else 1e3 * err["te_m"]["median"],
-        "kp_err_median_visible_px": float(np.median(e[vis])) if vis.any() else None,
-        "coverage_s1": cov_at(1.0),
-        "coverage_s2": cov_at(2.0),
-        "coverage_ideal_s1": 1 - float(np.exp(-0.5)),
-        "coverage_ideal_s2": 1 - float(np.exp(-2.0)),
-        "bop_ar_mssd": agg["bop19"].get("ar_mssd"),
-        "bop_ar_mspd": agg["bop19"].get("ar_mspd"),
-    }
-
-
-def _f(v, digits: int = 3) -> str:
-    return "–" if v is None else f"{v:.{digits}f}"
-
-
-def report_markdown(m: dict) -> str:
-    r, tr, tm, mc = m["results"], m["training"], m["timing_s"], m["machine"]
-    lines = [
-        "# keyloc demo",
-        "",
-        f"A keypoint pose estimator trained from nothing but a CAD model ({m['mesh']}) and a camera, in "
-        f"{m['budget']['minutes']:g} minutes of streamed training, evaluated on {r['n_frames']} held-out renders "
-        f"(another seed, occluders in {m['heldout']['occluder_probability']:.0%} of the frames). Scenario: "
-        f"{m['scenario']['rotation']} orientations, object {m['scenario']['distance_m'][0]:g}-"
-        f"{m['scenario']['distance_m'][1]:g} m from the camera, procedural backgrounds, distractors; PnP "
-        f"{m['scenario']['pnp']}.",
-        "",
-        f"Machine: {mc['cpu']}, {mc['cpu_count']} CPU(s), KEYLOC_THREADS={mc['threads']}, load average at start "
-        f"{', '.join(f'{x:.1f}' for x in mc['load_avg_at_start'] or [])}. Total wall time {tm['total']:.0f} s.",
-        "",
-        "## Results (held-out renders)",
-        "",
-        "| figure | value | goal |",
-        "|---|---|---|",
-        f"| PCK@5px, visible keypoints | {_f(r['pck5_visible'])} | ≥ {GOALS['pck5_visible']} |",
-        f"| PCK@5px, in-frame keypoints (occluded included) | {_f(r['pck5_inframe'])} | – |",
-        f"| PCK@10px in-frame: model / constant predictor | {_f(r['pck10_inframe'])} / "
-        f"{_f(r['pck10_constant_inframe'])} | model ≥ 2x constant |",
-        f"| ADD < 0.1 d recall | {_f(r['add_0.1d'])} | ≥ {GOALS['add_0.1d']} |",
-        f"| 5° 5 cm recall | {_f(r['5deg_5cm'])} | – |",
-        f"| PnP success | {_f(r['success_rate'])} | – |",
-        f"| median rotation / translation error | {_f(r['re_median_deg'], 2)}° / {_f(r['te_median_mm'], 1)} mm | – |",
-        f"| median keypoint error, visible | {_f(r['kp_err_median_visible_px'], 2)} px | – |",
-        f"| covariance coverage at s = 1 / 2 (calibrated) | {_f(r['coverage_s1'])} / {_f(r['coverage_s2'])} | "
-        f"ideal {r['coverage_ideal_s1']:.3f} / {r['coverage_ideal_s2']:.3f} |",
-        f"| BOP AR_MSSD / AR_MSPD | {_f(r['bop_ar_mssd'])} / {_f(r['bop_ar_mspd'])} | – |",
-        "",
-        "Pixels are original 640x480 image pixels. PCK@c: fraction of keypoints within c px of ground truth "
-        "(misses count). The constant predictor puts every keypoint at its mean location over the training "
-        "frames. Coverage: fraction of in-frame keypoints inside the Mahalanobis radius s of their predicted "
-        f"covariance, after scaling the covariances by {_f(m['calibration'].get('scale'), 3)} fitted on "
-        f"{m['calibration'].get('n_keypoints', 0)} visible keypoints of a separate calibration split.",
-        "",
-        "## Steps",
-        "",
-        "| step | module | seconds |",
-        "|---|---|---|",
-        f"| start services | clients/services.py | {tm['services']:.1f} |",
-        f"| Generate: load mesh, seed fps + surf keypoints | scene_server/generate/ (ops load_mesh, seed) | "
-        f"{tm['seed']:.1f} |",
-        f"| Control: stream randomized frames into training | clients/stream.py, nn_server/online.py | "
-        f"{tm['stream']:.1f} |",
-        f"| render held-out and calibration sets | scene_server/control/generate.py | {tm['render_eval']:.1f} |",
-        f"| calibrate covariances | nn_server/uncertainty/calibration.py | {tm['calibrate']:.1f} |",
-        f"| Convert: predict (MC t={m['budget']['mc']}), PnP, score | clients/cmd_evaluate.py, "
-        f"scene_server/convert/ | {tm['evaluate']:.1f} |",
-        "",
-        f"Training: {tr.get('frames_sent')} frames streamed ({_f(tr.get('frames_per_s'), 2)}/s), "
-        f"{tr.get('steps')} steps of batch {m['net']['train']['batch_size']}, final loss {_f(tr.get('loss'), 5)}; "
-        f"network {m['net']['model_config']}, input {m['net']['input']['width']}x{m['net']['input']['height']} "
-        f"({m['net']['input']['mode']} image), heatmap stride {m['net']['heatmap']['stride']}.",
-        "",
-        "## Pictures",
-        "",
-        "Keypoint sets (red squares: fps, trained; blue crosses: surf/doh, display; bold = visible):",
-        "",
-        "![keypoints](keypoints.png)",
-        "",
-        "![loss](loss.png)",
-        "",
-        "Held-out overlays (cyan: ground-truth outline, green: estimate, red: keypoints, yellow: 2-sigma ellipses):",
-        "",
-        "![contact sheet](contact_sheet.png)",
-        "",
-        "![PCK@c](pck_at_c.png) ![precision@s](precision_at_s.png) ![ADD](add_accuracy.png)",
-        "",
-        "Every metric of the scoring library, per target: evaluation/metrics.json and evaluation/report.md.",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def summary_table(m: dict) -> str:
-    r = m["results"]
-    rows = [
-        ("PCK@5px visible", _f(r["pck5_visible"]), f">= {GOALS['pck5_visible']}"),
-        ("PCK@5px in-frame", _f(r["pck5_inframe"]), ""),
-        ("PCK@10px model/const", f"{_f(r['pck10_inframe'])}/{_f(r['pck10_constant_inframe'])}", ">= 2x"),
-        ("ADD<0.1d recall", _f(r["add_0.1d"]), f">= {GOALS['add_0.1d']}"),
-        ("coverage s=2", _f(r["coverage_s2"]), f"ideal {r['coverage_ideal_s2']:.3f}"),
-        ("wall time", f"{m['timing_s']['total']:.0f} s", ""),
-    ]
-    w = max(len(a) for a, _, _ in rows)
-    return "\n".join(f"  {a.ljust(w)}  {b:>12}  {c}" for a, b, c in rows)
-
-
 # ---------------------------------------------------------------------------------------------- run
+
+
+def _services(args, log):
+    """(context manager yielding (scene endpoints, nn endpoint))."""
+    import contextlib
+
+    from clients.services import services, start
+
+    @contextlib.contextmanager
+    def cm():
+        started = []
+        with services(nn=args.nn, need=("nn",)) as (_s, nn_ep):
+            try:
+                eps = list(args.scene or [])
+                if not eps:
+                    for _ in range(args.workers or max(1, min(4, os.cpu_count() or 1))):
+                        s = start("scene_server")
+                        started.append(s)
+                        eps.append(s.endpoint)
+                yield eps, nn_ep
+            finally:
+                for s in started:
+                    s.stop()
+
+    return cm()
 
 
 def run(args) -> int:
     set_threads()
-    import numpy as np
-
-    from protocol import keyloc_version
     from protocol.client import Client, RemoteError, ServiceTimeout
     from scene_server.assets import default_camera_path, default_object_path
     from scene_server.camera import load_camera
-    from scene_server.control.generate import GenerateError, generate
-    from scene_server.convert.pipeline import load_keypoint_set
+    from scene_server.control.generate import GenerateError
+    from scene_server.mesh import load_mesh
 
-    from .services import services
-    from .stream import StreamError, StreamOptions, stream
+    from .cmd_pool import PoolRenderError
+    from .demo_report import demo_numbers, report_markdown, summary_table, write_outputs
 
-    t_start = time.monotonic()
+    log = Log()
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     out = Path(args.out or Path("runs") / f"demo-{stamp}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     mesh_path = Path(args.mesh or default_object_path()).resolve()
     camera = load_camera(args.camera or default_camera_path())
-    net = json.loads(json.dumps(NETS[args.net]))
+    net = NETS[args.net]
+    n_pool = args.pool or net["pool"]
     machine = machine_info()
-    timing: dict = {}
-
-    def log(msg: str) -> None:
-        print(f"[demo {time.monotonic() - t_start:5.0f} s] {msg}", file=sys.stderr, flush=True)
-
+    model_path = out / "model.pt"
     log(f"output folder {out}")
     try:
-        t0 = time.monotonic()
-        with services(scene=args.scene, nn=args.nn) as (scene_ep, nn_ep):
-            timing["services"] = time.monotonic() - t0
-            log(f"services: scene {scene_ep}, nn {nn_ep}")
-
-            # 2. Generate: fps keypoints (trained) and surf keypoints (display), by the scene service
-            t0 = time.monotonic()
-            scene = Client(scene_ep, name="keyloc-demo")
-            mesh_info, _ = scene.call("load_mesh", {"path": str(mesh_path), "units": "auto"}, timeout_s=120)
-            mesh_id = mesh_info["mesh_id"]
-            kp_path, surf_path = out / "keypoints_fps.json", out / "keypoints_surf.json"
-            seeded = {}
-            for method, path in (("fps", kp_path), ("surf", surf_path)):
-                res, _ = scene.call(
-                    "seed",
-                    {
-                        "mesh_id": mesh_id,
-                        "method": method,
-                        "n": args.keypoints,
-                        "seed": args.seed,
-                        "out": str(path),
-                    },
-                    timeout_s=300,
+        with _services(args, log) as (scene_eps, nn_ep):
+            log.step("services")
+            log(f"services: nn {nn_ep}, scene {' '.join(scene_eps)}")
+            with Client(scene_eps[0], name="keyloc-demo") as scene:
+                kp_path, surf_path, keypoints, surf_source = seed_keypoints(
+                    scene, mesh_path, camera, out, args.keypoints, args.seed, log
                 )
-                seeded[method] = res
-                for w in res.get("warnings") or []:
-                    log(f"seed {method}: {w}")
-            keypoints = load_keypoint_set(kp_path)
-            surf_xyz = np.array([k["xyz"] for k in seeded["surf"]["keypoints"]["keypoints"]], np.float64)
-            surf_source = sorted({k["source"] for k in seeded["surf"]["keypoints"]["keypoints"]})
-            keypoints_figure(
-                scene,
-                mesh_id,
-                camera,
-                {"fps (trained)": keypoints.xyz, f"{'/'.join(surf_source)} (display)": surf_xyz},
-                out / "keypoints.png",
+            log.step("seed")
+            train_cfg, held_cfg, pool_summary = render_data(
+                args, scene_eps, mesh_path, kp_path, camera, out, n_pool, log
             )
-            scene.close()
-            timing["seed"] = time.monotonic() - t0
-            log(f"seeded {args.keypoints} fps keypoints ({kp_path.name}) and a {'/'.join(surf_source)} set")
-
-            # 3. Control: configure the network, then stream randomized frames into training
-            t0 = time.monotonic()
-            train_cfg = demo_config(camera, args.rotation)
-            model_path = out / "model.pt"
-            nn = Client(nn_ep, name="keyloc-demo")
-            cfg = {
-                **net,
-                "model_config": {**net["model_config"], "num_keypoints": len(keypoints.names)},
-                "keypoints_sha256": keypoints.sha256,
-                "keypoint_names": keypoints.names,
-            }
-            nn.call("load", {"config": cfg}, timeout_s=120, wait_busy_s=60.0)
-            st, _ = nn.call("train_status", {}, timeout_s=10)
-            summary = stream(
-                StreamOptions(
-                    mesh=str(mesh_path),
-                    keypoints=str(kp_path),
-                    out=str(model_path),
-                    minutes=args.minutes,
-                    workers=args.workers,
-                    seed=args.seed,
-                    config=train_cfg,
-                    nn=nn_ep,
-                    send_prior=False,
-                    save_every_s=1e9,
-                    progress=not args.no_progress,
-                    loss_png=str(out / "loss.png"),
-                )
+            log.step("render")
+            lm = load_mesh(mesh_path, "auto")
+            with Client(nn_ep, name="keyloc-demo") as nn:
+                status = train(nn, args, lm, kp_path, model_path, out / "pool", net, log)
+            log.step("train")
+            chosen = choose_and_calibrate(
+                scene_eps[0], nn_ep, model_path, keypoints, out / "validation", args.mc, lm, log
             )
-            status = summary.get("status") or {}
-            # stop training: the saved checkpoint is what gets evaluated, and the CPU is needed for rendering
-            nn.call("load", {"path": str(model_path)}, timeout_s=120, wait_busy_s=60.0)
-            nn.close()
-            timing["stream"] = time.monotonic() - t0
-            training = {
-                "frames_sent": summary.get("frames_sent"),
-                "frames_per_s": summary.get("frames_per_s"),
-                "steps": status.get("step"),
-                "steps_per_s": status.get("steps_per_s"),
-                "loss": status.get("loss"),
-                "fresh_fraction": status.get("fresh_fraction"),
-                "seconds": summary.get("seconds"),
-                "seed": args.seed,
-                "randomization": train_cfg_for_mesh(train_cfg, mesh_path).to_json(),
-                "device": (st.get("model") or {}).get("device"),
-                "bf16": (st.get("model") or {}).get("bf16"),
-            }
-            log(f"trained {training['steps']} steps on {training['frames_sent']} streamed frames")
-
-            # 4. Convert: held-out and calibration renders, calibration, evaluation
-            t0 = time.monotonic()
-            held_cfg = demo_config(camera, args.rotation, heldout=True)
-            heldout_dir, calib_dir = out / "heldout", out / "calibration"
-            for d, n, seed in (
-                (heldout_dir, args.heldout, args.seed + 1000),
-                (calib_dir, args.calib, args.seed + 2000),
-            ):
-                generate(
-                    str(mesh_path),
-                    str(kp_path),
-                    n,
-                    str(d),
-                    seed=seed,
-                    config=held_cfg,
-                    split="test",
-                    progress=not args.no_progress,
-                )
-            timing["render_eval"] = time.monotonic() - t0
-            t0 = time.monotonic()
-            calibration = calibrate(scene_ep, nn_ep, model_path, keypoints, calib_dir, args.mc, log)
-            timing["calibrate"] = time.monotonic() - t0
-            t0 = time.monotonic()
-            eval_dir = out / "evaluation"
-            ev_args = [
-                "--model", str(model_path), "--dataset", str(heldout_dir), "--keypoints", str(kp_path),
-                "--out", str(eval_dir), "--split", "test", "--mc", str(args.mc), "--no-vsd", "--pnp", args.pnp,
-                "--scene", scene_ep, "--nn", nn_ep,
-            ]  # fmt: skip
+            log.step("validate")
+            ev = ["--model", str(model_path), "--dataset", str(out / "heldout"), "--keypoints", str(kp_path),
+                  "--out", str(out / "evaluation"), "--split", "test", "--mc", str(args.mc), "--no-vsd",
+                  "--scene", scene_eps[0], "--nn", nn_ep] + (["--refine"] if chosen["refine"] else [])  # fmt: skip
             if args.no_progress:
-                ev_args.append("--no-progress")
-            rc = evaluate(ev_args)
+                ev.append("--no-progress")
+            rc = evaluate(ev)
             if rc:
                 print(f"keyloc demo: the evaluation failed (exit {rc})", file=sys.stderr)
                 return rc
-            timing["evaluate"] = time.monotonic() - t0
-    except (RemoteError, ServiceTimeout, StreamError, GenerateError, RuntimeError, ValueError, OSError) as e:
+            log.step("evaluate")
+    except (
+        RemoteError,
+        ServiceTimeout,
+        GenerateError,
+        PoolRenderError,
+        RuntimeError,
+        ValueError,
+        OSError,
+    ) as e:
         print(f"keyloc demo: error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-
-    # 5. report
-    eval_metrics = json.loads((eval_dir / "metrics.json").read_text())
-    const_uv = mean_training_uv(
-        train_cfg_for_mesh(train_cfg, mesh_path), args.seed, training["frames_sent"] or 0, keypoints.xyz
-    )
-    results = demo_numbers(eval_metrics, heldout_dir, const_uv, camera.width, camera.height)
+    eval_metrics = json.loads((out / "evaluation" / "metrics.json").read_text())
+    results = demo_numbers(eval_metrics, out / "heldout", out / "pool", camera.width, camera.height)
     for name in ("contact_sheet.png", "pck_at_c.png", "precision_at_s.png", "add_accuracy.png"):
-        if (eval_dir / name).exists():
-            shutil.copyfile(eval_dir / name, out / name)
-    timing["total"] = time.monotonic() - t_start
+        if (out / "evaluation" / name).exists():
+            shutil.copyfile(out / "evaluation" / name, out / name)
+    log.timing["total"] = time.monotonic() - log.t0
     metrics = {
         "format": "keyloc.demo",
-        "version": 1,
-        "keyloc_version": keyloc_version(),
+        "version": 2,
         "mesh": str(mesh_path),
         "camera": camera.to_json(),
         "machine": machine,
-        "budget": {"minutes": args.minutes, "mc": args.mc, "net": args.net},
-        "scenario": {
-            "rotation": args.rotation,
-            "distance_m": list(train_cfg.distance_range_m),
-            "pnp": args.pnp,
-        },
+        "budget": {"minutes": args.minutes, "mc": args.mc, "net": args.net, "pool": n_pool},
+        "scenario": {"rotation": args.rotation, "distance_m": list(train_cfg.distance_range_m)},
         "net": net,
         "keypoints": {
             "trained": str(kp_path),
@@ -635,56 +488,23 @@ def run(args) -> int:
             "sha256": keypoints.sha256,
             "display": str(surf_path),
             "display_source": surf_source,
-        },
-        "training": training,
+        },  # fmt: skip
+        "pool": pool_summary,
+        "training": status,
+        "chosen_on_validation": chosen,
         "heldout": {
-            "dir": str(heldout_dir),
+            "dir": str(out / "heldout"),
             "n_frames": args.heldout,
             "seed": args.seed + 1000,
             "occluder_probability": held_cfg.occluder_probability,
-        },
-        "calibration": {
-            "dir": str(calib_dir),
-            "n_frames": args.calib,
-            "seed": args.seed + 2000,
-            "method": calibration.get("method"),
-            "scale": (calibration.get("scales") or {}).get(calibration.get("method") or "moments"),
-            "n_keypoints": calibration.get("n_keypoints"),
-        },
-        "constant_predictor_uv": const_uv.tolist(),
+        },  # fmt: skip
         "results": results,
         "goals": GOALS,
-        "timing_s": timing,
-        "evaluation": str(eval_dir / "metrics.json"),
+        "timing_s": log.timing,
+        "evaluation": str(out / "evaluation" / "metrics.json"),
     }
-    from scene_server.convert.evaluate import clean_json
-
-    (out / "metrics.json").write_text(json.dumps(clean_json(metrics), indent=1, allow_nan=False))
-    (out / "report.md").write_text(report_markdown(metrics))
-    for name in (
-        "report.md",
-        "metrics.json",
-        "keypoints.png",
-        "loss.png",
-        "contact_sheet.png",
-        "pck_at_c.png",
-        "precision_at_s.png",
-        "add_accuracy.png",
-        "model.pt",
-        "keypoints_fps.json",
-        "keypoints_surf.json",
-    ):
-        if (out / name).exists():
-            print(f"wrote {out / name}")
+    write_outputs(out, metrics, report_markdown(metrics))
     print(f"keyloc demo ({args.minutes:g} min training, {machine['cpu_count']} CPUs):")
     print(summary_table(metrics))
     print(f"report: {out / 'report.md'}")
     return 0
-
-
-def train_cfg_for_mesh(cfg, mesh_path: Path):
-    """The stream's config with the object's geometry filled in, exactly as clients/stream.py fills it."""
-    from scene_server.control.randomize import for_mesh
-    from scene_server.mesh import load_mesh
-
-    return for_mesh(cfg, load_mesh(mesh_path, "auto").mesh)

@@ -43,8 +43,21 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--targets", default=None, help="BOP targets file (default: every GT instance of the object)"
     )
-    p.add_argument("--pnp", nargs="+", default=["epnp_iterative"], help="PnP spec(s); several = one run each")
-    p.add_argument("--ransac-px", type=float, default=8.0)
+    p.add_argument(
+        "--pnp",
+        nargs="+",
+        default=None,
+        help="PnP spec(s); several = one run each (default: the model's: ransac+epnp_iterative+lm at 5 px for "
+        "two-stage models, epnp_iterative otherwise)",
+    )
+    p.add_argument(
+        "--ransac-px", type=float, default=None, help="RANSAC threshold (default 5 two-stage, else 8)"
+    )
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="two-stage models: crop again at the box of the first pose and solve again",
+    )
     p.add_argument(
         "--mc",
         type=int,
@@ -54,7 +67,7 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--cov-method", nargs="+", default=[None], help="NN covariance method(s); several = one run each"
     )
-    p.add_argument("--min-score", type=float, default=0.1)
+    p.add_argument("--min-score", type=float, default=None, help="default 0 two-stage, else 0.1")
     p.add_argument("--max-targets", type=int, default=None, help="evaluate only the first N targets")
     p.add_argument("--no-vsd", action="store_true", help="skip AR_VSD even where the dataset has depth")
     p.add_argument("--contact", type=int, default=12, help="overlays in the contact sheet (default 12)")
@@ -150,14 +163,14 @@ def run(args) -> int:
     )
     from scene_server.convert.overlay import contact_sheet, draw_pose_overlay
     from scene_server.convert.pipeline import PnPSpec, PredictConfig, Predictor, load_keypoint_set
-    from scene_server.convert.pnp import select_keypoints
     from scene_server.convert.recall import GtInstance, load_targets
 
     from .services import services
 
     out = Path(args.out)
     try:
-        specs = [PnPSpec.parse(s, args.ransac_px) for s in args.pnp]
+        px = args.ransac_px if args.ransac_px is not None else 8.0
+        specs = [PnPSpec.parse(s, px) for s in args.pnp] if args.pnp else None
         keypoints = load_keypoint_set(args.keypoints)
         root = Path(args.dataset)
         dataset = Dataset(root, _split(root, args.split))
@@ -195,24 +208,31 @@ def run(args) -> int:
             for model_path in args.model:
                 for cov_method in args.cov_method:
                     config = PredictConfig(
-                        pnp=specs[0], mc=args.mc, min_score=args.min_score, cov_method=cov_method
+                        pnp=specs[0] if specs else None,
+                        mc=args.mc,
+                        min_score=args.min_score,
+                        cov_method=cov_method,
+                        refine=args.refine,
                     )
-                    group = []
-                    for spec in specs:
-                        label = Path(model_path).stem
-                        if len(args.cov_method) > 1 or cov_method:
-                            label += f"/{cov_method or 'default'}"
-                        label += f"/{spec}"
-                        run_cfg = {
-                            "model": str(model_path),
-                            "cov_method": cov_method,
-                            "pnp": str(spec),
-                            "mc": args.mc,
-                            "min_score": args.min_score,
-                        }
-                        group.append(Run(label, run_cfg))
-                    runs += group
                     with Predictor(scene_ep, nn_ep, model_path, keypoints, config) as predictor:
+                        run_specs = specs or [predictor.config.pnp]
+                        min_score = predictor.config.min_score
+                        group = []
+                        for spec in run_specs:
+                            label = Path(model_path).stem
+                            if len(args.cov_method) > 1 or cov_method:
+                                label += f"/{cov_method or 'default'}"
+                            label += f"/{spec}" + ("+refine" if args.refine and predictor.two_stage else "")
+                            run_cfg = {
+                                "model": str(model_path),
+                                "cov_method": cov_method,
+                                "pnp": str(spec),
+                                "mc": args.mc,
+                                "min_score": min_score,
+                                "refine": bool(args.refine and predictor.two_stage),
+                            }
+                            group.append(Run(label, run_cfg))
+                        runs += group
                         for tg in targets:
                             frame = dataset.frame(int(tg["scene_id"]), int(tg["im_id"]))
                             image = dataset.load_rgb(frame)
@@ -228,21 +248,9 @@ def run(args) -> int:
                                 for i in frame.instances
                             ]
                             gtf = gt_record_fields(frame, inst, kp3d, obj, w, h, ds_kp_matches)
-                            t0 = time.perf_counter()
-                            nn = predictor.nn_predict(image)
-                            t_nn = time.perf_counter() - t0
-                            kps = nn["keypoints"]
-                            uv = np.array([k["uv"] for k in kps], np.float64).reshape(-1, 2)
-                            cov = np.array([k["cov"] for k in kps], np.float64).reshape(-1, 2, 2)
-                            score = np.array([k["score"] for k in kps], np.float64)
-                            used = select_keypoints(uv, score, args.min_score, (w, h))
-                            used_mask = np.zeros(len(uv), bool)
-                            used_mask[used] = True
-                            for run_ in group:
-                                t1 = time.perf_counter()
-                                spec = PnPSpec.parse(run_.config["pnp"], args.ransac_px)
-                                pose = predictor.solve(uv, cov, frame.K, used, spec)
-                                t_pnp = time.perf_counter() - t1
+                            for run_, spec in zip(group, run_specs):
+                                t0 = time.perf_counter()
+                                est = predictor.estimate(image, frame.K, (w, h), spec)
                                 run_.records.append(
                                     TargetRecord(
                                         scene_id=frame.scene_id,
@@ -254,12 +262,15 @@ def run(args) -> int:
                                         height=h,
                                         R_gt=inst.R,
                                         t_gt=inst.t,
-                                        uv_pred=uv,
-                                        cov_pred=cov,
-                                        score=score,
-                                        used=used_mask,
-                                        pose=pose,
-                                        time_s=t_nn + t_pnp,
+                                        uv_pred=est["uv"],
+                                        cov_pred=est["cov"],
+                                        score=est["score"],
+                                        used=est["used"],
+                                        pose=est["pose"],
+                                        time_s=time.perf_counter() - t0,
+                                        box_pred=est["box"],
+                                        found=est["found"],
+                                        localizer_score=est["localizer_score"],
                                         **gtf,
                                     )
                                 )

@@ -64,6 +64,7 @@ class TwoStageConfig:
     localizer_hw: tuple[int, int] = (120, 160)
     sigma_cells: float = 1.25  # keypoint target Gaussian, in heatmap cells
     decoder: str = "dark"
+    refine: bool = False  # predict: crop again at the box of the first pose (chosen on a validation set)
     negative_p: float = 0.03  # localiser frames without the object
     min_score: float = 0.3  # localiser peak below this: "not found"
     composite: dict = field(default_factory=dict)  # CompositeConfig fields

@@ -62,6 +62,9 @@ class TargetRecord:
     pose: dict  # the predict result's pose
     time_s: float = -1.0
     overlay_path: str | None = None
+    box_pred: np.ndarray | None = None  # the crop box the keypoints came from (x_min, y_min, x_max, y_max)
+    found: bool = True  # False: the localiser found no object (no keypoints, no pose)
+    localizer_score: float | None = None
 
     @property
     def success(self) -> bool:
@@ -122,6 +125,15 @@ def target_metrics(rec: TargetRecord, obj: ObjectModel) -> dict:
     inside = ke.in_frame(rec.uv_gt, rec.width, rec.height)
     err = ke.pixel_errors(rec.uv_pred, rec.uv_gt)
     out["kp_err_px"] = [_f(e) for e in err]
+    # squared Mahalanobis distance of each keypoint's error under its predicted covariance (coverage by class)
+    d2 = [None] * len(err)
+    for j in range(len(err)):
+        e, c = rec.uv_pred[j] - rec.uv_gt[j], rec.cov_pred[j]
+        if np.all(np.isfinite(e)) and np.all(np.isfinite(c)):
+            det = c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0]
+            if det > 0 and c[0, 0] > 0:
+                d2[j] = _f((c[1, 1] * e[0] ** 2 - (c[0, 1] + c[1, 0]) * e[0] * e[1] + c[0, 0] * e[1] ** 2) / det)
+    out["kp_d2"] = d2
     out["kp_err_mean_px"] = (
         _f(err[inside].mean()) if inside.any() and np.isfinite(err[inside]).all() else None
     )
@@ -137,6 +149,18 @@ def target_metrics(rec: TargetRecord, obj: ObjectModel) -> dict:
     out["pck_visible"] = _f(pck["pck_visible"])
     out["oks"] = _f(ke.oks(rec.uv_pred, rec.uv_gt, rec.px_count_all, inside))
     out["mean_score"] = _f(rec.score.mean())
+    out["found"] = bool(rec.found)
+    out["localizer_score"] = _f(rec.localizer_score)
+    out["box_iou"] = out["centre_inside"] = None
+    if rec.box_pred is not None and rec.bbox_obj[2] > 0:
+        from .crop import box_iou
+
+        x, y, w, h = (float(v) for v in rec.bbox_obj)
+        gt = np.array([x, y, x + w, y + h])
+        b = np.asarray(rec.box_pred, np.float64)
+        out["box_iou"] = box_iou(b, gt)
+        cu, cv = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
+        out["centre_inside"] = bool(gt[0] <= cu <= gt[2] and gt[1] <= cv <= gt[3])
     keys = (
         "add_m",
         "adi_m",
@@ -305,10 +329,19 @@ def pose_aggregates(
         float(np.sum(np.isfinite(add_pts) & (add_pts <= th / 1000.0)) / n) if n else None
         for th in ADD_CURVE_MM
     ]
+    ious_box = [m["box_iou"] for m in per_target if m.get("box_iou") is not None]
+    inside = [m["centre_inside"] for m in per_target if m.get("centre_inside") is not None]
+    localizer = {
+        "found_rate": sum(1 for m in per_target if m.get("found", True)) / n if n else None,
+        "box_iou": _stats(ious_box),
+        "centre_inside_rate": float(np.mean(inside)) if inside else None,
+        "n_boxes": len(ious_box),
+    }
     return {
         "n_targets": n,
         "n_success": len(succ),
         "success_rate": len(succ) / n if n else None,
+        "localizer": localizer,
         "errors": stats,
         "recall": rec,
         "dream_add_auc_keypoints": ke.dream_add_auc(add_kp, n_strict),

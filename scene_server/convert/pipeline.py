@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -138,11 +138,23 @@ def load_prior(path: str | Path, keypoints: KeypointSet, K: np.ndarray) -> tuple
 # ---------------------------------------------------------------------------------------------- predictor
 
 
+# The two-stage estimator's pose (docs/guide/convert.md): RANSAC over EPnP at 5 px (occluded keypoints are the
+# outliers), EPnP + ITERATIVE on the inliers, then Levenberg-Marquardt on them.
+TWO_STAGE_PNP = "ransac+epnp_iterative+lm"
+TWO_STAGE_RANSAC_PX = 5.0
+TWO_STAGE_MIN_SCORE = 0.0
+
+
 @dataclass
 class PredictConfig:
-    pnp: PnPSpec = field(default_factory=PnPSpec)
+    pnp: PnPSpec | None = (
+        None  # None: the model's default (TWO_STAGE_PNP for two-stage models, else epnp_iterative)
+    )
     mc: int | None = None  # MC-dropout passes t (1 = deterministic; None = the NN service's default, 20)
-    min_score: float = DEFAULT_MIN_SCORE
+    min_score: float | None = (
+        None  # None: 0 for two-stage models (RANSAC decides), DEFAULT_MIN_SCORE otherwise
+    )
+    refine: bool = False  # two-stage: crop again at the box of the first pose and solve again
     cov_method: str | None = None  # NN covariance method; None = the NN service's default
     # How the image travels to the NN service. "raw" (default): 0.9 MB for 640x480 on loopback, measured ~65 ms
     # cheaper per call here than "png" (lossless, smaller; for remote links). See bench/predict.py.
@@ -165,7 +177,17 @@ class Predictor:
         self.keypoints = keypoints
         self.config = config or PredictConfig()
         self.model_path = str(Path(model_path).resolve())
+        self.nn_args: dict = {}  # more predict args for every call (e.g. the two-stage "decoder")
         self.model_info, _ = self.nn.call("load", {"path": self.model_path})
+        info = self.model_info.get("model") or {}
+        self.two_stage = info.get("kind") == "two_stage"
+        self.hull = np.asarray(info["geometry"]["hull_m"], np.float64) if self.two_stage else None
+        if self.config.pnp is None:
+            self.config.pnp = (
+                PnPSpec.parse(TWO_STAGE_PNP, TWO_STAGE_RANSAC_PX) if self.two_stage else PnPSpec()
+            )
+        if self.config.min_score is None:
+            self.config.min_score = TWO_STAGE_MIN_SCORE if self.two_stage else DEFAULT_MIN_SCORE
 
     def close(self) -> None:
         self.scene.close()
@@ -180,9 +202,17 @@ class Predictor:
     # -- stages
 
     def nn_predict(
-        self, image: np.ndarray, prior_uv: np.ndarray | None = None, prior_valid: np.ndarray | None = None
+        self,
+        image: np.ndarray,
+        prior_uv: np.ndarray | None = None,
+        prior_valid: np.ndarray | None = None,
+        box: np.ndarray | None = None,
     ) -> dict:
-        args: dict = {} if self.config.mc is None else {"t": int(self.config.mc)}
+        args: dict = dict(self.nn_args)
+        if self.config.mc is not None:
+            args["t"] = int(self.config.mc)
+        if box is not None:
+            args["box"] = [float(v) for v in box]
         if self.config.cov_method:
             args["method"] = self.config.cov_method  # the NN service's name for the covariance method
         if self.keypoints.sha256:
@@ -198,6 +228,8 @@ class Predictor:
             )
         result, _ = self.nn.call("predict", args, bufs)
         n = len(self.keypoints.names)
+        if result.get("found") is False:
+            return result  # the localiser found no object: no keypoints, reason given
         if len(result.get("keypoints", [])) != n:
             raise ValueError(
                 f"the model predicts {len(result.get('keypoints', []))} keypoints, the set has {n}"
@@ -250,15 +282,24 @@ class Predictor:
         t1 = time.perf_counter()
         nn = self.nn_predict(image, prior_uv, prior_valid)
         t2 = time.perf_counter()
-        kps = nn["keypoints"]
-        uv = np.array([k["uv"] for k in kps], np.float64).reshape(-1, 2)
-        cov = np.array([k["cov"] for k in kps], np.float64).reshape(-1, 2, 2)
-        score = np.array([k["score"] for k in kps], np.float64)
-        used = select_keypoints(uv, score, self.config.min_score, (camera.width, camera.height))
-        pose = self.solve(uv, cov, camera.K, used)
+        if nn.get("found") is False:
+            return self._not_found(nn, camera, undistorted, decode_ms, t0, t1, t2)
+        size = (camera.width, camera.height)
+        uv, cov, score, used, pose = self._keypoints_and_pose(nn, camera.K, size)
+        refined = False
+        if self.config.refine and self.two_stage and pose.get("success"):
+            from nn_server.two_stage import box_from_pose
+
+            box = box_from_pose(self.hull, camera.K, np.asarray(pose["R"]), np.asarray(pose["t"]))
+            if box is not None:
+                nn2 = self.nn_predict(image, prior_uv, prior_valid, box=box)
+                if nn2.get("found") is not False:
+                    nn = nn2
+                    uv, cov, score, used, pose = self._keypoints_and_pose(nn, camera.K, size)
+                    refined = True
         t3 = time.perf_counter()
         out_kps = []
-        for j, k in enumerate(kps):
+        for j, k in enumerate(nn["keypoints"]):
             out_kps.append(
                 {
                     "name": self.keypoints.names[j],
@@ -272,6 +313,10 @@ class Predictor:
         return {
             "keypoints": out_kps,
             "pose": pose,
+            "found": True,
+            "box": nn.get("box"),
+            "box_source": "pose" if refined else nn.get("box_source"),
+            "localizer_score": nn.get("localizer_score"),
             "timing_ms": {
                 "decode": decode_ms,
                 "undistort": 1e3 * (t1 - t0),
@@ -281,6 +326,90 @@ class Predictor:
             },
             "covariance": nn.get("covariance"),
             "prior_used": bool((nn.get("model") or {}).get("prior_used", prior_uv is not None)),
+            "nn_timing_ms": nn.get("timing_ms"),
+            "image_frame": "undistorted" if undistorted else "original",
+            "K": camera.K.tolist(),
+            "image_size": [camera.width, camera.height],
+            "keypoints_sha256": self.keypoints.sha256,
+            "model": self.model_path,
+            "mc": self.config.mc,
+            "min_score": self.config.min_score,
+        }
+
+    def estimate(
+        self, image: np.ndarray, K: np.ndarray, image_size: tuple[int, int], spec: PnPSpec | None = None
+    ) -> dict:
+        """Keypoints and pose of one (undistorted) image as arrays, for evaluation: {"uv" [K, 2] (NaN when the
+        localiser found nothing), "cov", "score", "used" (bool mask), "pose", "found", "box", "localizer_score",
+        "nn"}; with config.refine, the second pass's."""
+        spec = spec or self.config.pnp
+        n = len(self.keypoints.names)
+        nn = self.nn_predict(image)
+        if nn.get("found") is False:
+            return {
+                "uv": np.full((n, 2), np.nan),
+                # finite and huge: no keypoint, so it lies outside every Mahalanobis radius (precision@s)
+                "cov": np.broadcast_to(np.eye(2) * 1e12, (n, 2, 2)).copy(),
+                "score": np.zeros(n),
+                "used": np.zeros(n, bool),
+                "pose": _failed_pose(str(spec), [nn.get("reason") or "not found"]),
+                "found": False,
+                "box": None,
+                "localizer_score": nn.get("localizer_score"),
+                "nn": nn,
+            }
+        uv, cov, score, used, pose = self._keypoints_and_pose(nn, K, image_size, spec)
+        if self.config.refine and self.two_stage and pose.get("success"):
+            from nn_server.two_stage import box_from_pose
+
+            box = box_from_pose(self.hull, K, np.asarray(pose["R"]), np.asarray(pose["t"]))
+            if box is not None:
+                nn2 = self.nn_predict(image, box=box)
+                if nn2.get("found") is not False:
+                    nn = nn2
+                    uv, cov, score, used, pose = self._keypoints_and_pose(nn, K, image_size, spec)
+        mask = np.zeros(n, bool)
+        mask[used] = True
+        return {
+            "uv": uv,
+            "cov": cov,
+            "score": score,
+            "used": mask,
+            "pose": pose,
+            "found": True,
+            "box": None if nn.get("box") is None else np.asarray(nn["box"], np.float64),
+            "localizer_score": nn.get("localizer_score"),
+            "nn": nn,
+        }
+
+    def _keypoints_and_pose(self, nn: dict, K: np.ndarray, image_size: tuple[int, int], spec=None):
+        kps = nn["keypoints"]
+        uv = np.array([k["uv"] for k in kps], np.float64).reshape(-1, 2)
+        cov = np.array([k["cov"] for k in kps], np.float64).reshape(-1, 2, 2)
+        score = np.array([k["score"] for k in kps], np.float64)
+        used = select_keypoints(uv, score, self.config.min_score, image_size)
+        return uv, cov, score, used, self.solve(uv, cov, K, used, spec)
+
+    def _not_found(self, nn: dict, camera: Camera, undistorted: bool, decode_ms: float, t0, t1, t2) -> dict:
+        """The result when the localiser finds no object: no keypoints, no pose, the reason."""
+        reason = nn.get("reason") or "the localiser found no object"
+        return {
+            "keypoints": [],
+            "pose": _failed_pose(str(self.config.pnp), [reason]),
+            "found": False,
+            "reason": reason,
+            "box": None,
+            "box_source": nn.get("box_source"),
+            "localizer_score": nn.get("localizer_score"),
+            "timing_ms": {
+                "decode": decode_ms,
+                "undistort": 1e3 * (t1 - t0),
+                "nn": 1e3 * (t2 - t1),
+                "pnp": 0.0,
+                "total": decode_ms + 1e3 * (t2 - t0),
+            },
+            "covariance": None,
+            "prior_used": False,
             "nn_timing_ms": nn.get("timing_ms"),
             "image_frame": "undistorted" if undistorted else "original",
             "K": camera.K.tolist(),
