@@ -2,7 +2,7 @@
                [--prior FILE] [--mc T] [--pnp METHOD] [--overlay PNG] [--json]
 
 The image goes to the NN service (keypoints with covariances come back), the scene service solves PnP with the
-3D keypoints and K, and the result (CONTRACTS.md "predict result": keypoints, pose with cov6, timing_ms) is
+3D keypoints and K, and the result (docs/formats.md "predict result": keypoints, pose with cov6, timing_ms) is
 written to --out.
 
 Batch: --image may be a folder; every .png/.jpg/.jpeg in it is predicted, --out is then a folder of
@@ -42,7 +42,7 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--keypoints", required=True, help="keypoint-set file the model was trained on")
     p.add_argument("--out", required=True, help="result JSON (a folder in batch mode)")
-    p.add_argument("--prior", default=None, help="prior file: {type: pose|uv|joints, ...} (CONTRACTS.md)")
+    p.add_argument("--prior", default=None, help="prior file: {type: pose|uv|joints, ...} (docs/formats.md)")
     p.add_argument(
         "--mc",
         type=int,

@@ -43,7 +43,7 @@ def synth_frames(n: int, seed: int = 0, hw: tuple[int, int] = (64, 64)) -> list[
 
 
 def write_dataset(root: Path, samples: list[Sample], split: str = "train", f_px: float = 100.0) -> Path:
-    """Write samples in the keyloc/BOP layout of CONTRACTS.md (one scene): rgb, scene_camera, scene_gt,
+    """Write samples in the keyloc/BOP layout of docs/formats.md (one scene): rgb, scene_camera, scene_gt,
     scene_gt_info (bbox_visib of the keypoints), scene_kp, and keypoints/obj_000001.json."""
     scene = root / split / "000000"
     (scene / "rgb").mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,7 @@
 """The Convert flow, client side: image -> NN `predict` -> drop unusable keypoints -> scene `solve_pnp` -> pose.
 
 `Predictor` holds one client per service, the 3D keypoint set and the PnP settings. `predict(image, camera)`
-returns the predict result of CONTRACTS.md:
+returns the predict result of docs/formats.md:
 
     {"keypoints": [{"name", "uv", "cov", "score", "visible_pred", "used"}],
      "pose": {"R", "t", "frame": "T_cam_model", "method", "inliers", "reproj_err_px", "cov6", "success", ...},
@@ -108,7 +108,7 @@ def load_keypoint_set(path: str | Path) -> KeypointSet:
 
 
 def load_prior(path: str | Path, keypoints: KeypointSet, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A `--prior FILE` (CONTRACTS.md) as (prior_uv [K,2] float64, prior_valid [K] bool), in the pixels of the
+    """A `--prior FILE` (docs/formats.md) as (prior_uv [K,2] float64, prior_valid [K] bool), in the pixels of the
     image sent to the network. A pose prior is projected with the pinhole K; points behind the camera are
     invalid. Joint priors belong to articulated models and are refused here."""
     d = json.loads(Path(path).read_text())

@@ -90,7 +90,7 @@ class PnPResult:
     residuals_px: np.ndarray | None = None  # [N] per-point reprojection error, all input points
 
     def to_json(self) -> dict:
-        """The `pose` object of the predict result (CONTRACTS.md), plus success/requested/notes."""
+        """The `pose` object of the predict result (docs/formats.md), plus success/requested/notes."""
         return {
             "R": None if self.R is None else self.R.tolist(),
             "t": None if self.t is None else self.t.tolist(),

@@ -1,6 +1,6 @@
 """Covariance-weighted pose refinement and the 6x6 pose covariance.
 
-Pose convention (CONTRACTS.md): T_cam_model = (R, t), x_cam = R·x + t. A pose perturbation is the 6-vector
+Pose convention (docs/formats.md): T_cam_model = (R, t), x_cam = R·x + t. A pose perturbation is the 6-vector
 δ = (δθ, δt), δθ a rotation vector in radians applied on the LEFT in the camera frame, δt in metres:
 
     R ← exp([δθ]×)·R,    t ← t + δt.

@@ -1,4 +1,4 @@
-"""The keypoint-set file `keyloc.keypoints` v1 (CONTRACTS.md), its canonical hash, and validation against a mesh.
+"""The keypoint-set file `keyloc.keypoints` v1 (docs/formats.md), its canonical hash, and validation against a mesh.
 
 ```
 {"format": "keyloc.keypoints", "version": 1, "units": "m",

@@ -1,6 +1,6 @@
 """3D keypoints -> 2D pixels with visibility codes (the thesis's WorldToScreenPoint, plus occlusion).
 
-Visibility codes (CONTRACTS.md scene_kp.json): 0 outside the image, 1 occluded by another object,
+Visibility codes (docs/formats.md scene_kp.json): 0 outside the image, 1 occluded by another object,
 2 self-occluded, 3 visible, 4 unknown (no depth to test against).
 
 The depth test. A keypoint x (camera depth z, pixel uv) is *seen* in a depth buffer D when one of the (up to) four
