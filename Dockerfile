@@ -5,7 +5,8 @@ RUN apt-get update && apt-get install -y --no-install-recommends \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY requirements.lock pyproject.toml ./
-RUN pip install --no-cache-dir -r requirements.lock && pip install --no-cache-dir --no-deps pyrender==0.1.45
+# pyrender 0.1.45 is vendored in third_party/ (its PyOpenGL==3.1.0 pin forbids the 3.1.10 that EGL and OSMesa need)
+RUN pip install --no-cache-dir -r requirements.lock
 COPY . .
 RUN pip install --no-cache-dir --no-deps -e .
 ENV PYOPENGL_PLATFORM=egl PYTHONUNBUFFERED=1

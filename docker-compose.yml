@@ -1,16 +1,23 @@
 # keyloc's two services and the web annotation form. Each runs from the one Dockerfile; each healthcheck pings.
-# Several scene workers can feed one trainer: `docker compose up --scale scene=2` needs distinct host ports, so
-# scale without the ports mapping (the workers reach nn by its service name).
+#
+# Scale-out: every `scene` container feeds the `nn` service on its own (KEYLOC_FEED): it asks nn for frame
+# indices of the open stream, renders them and sends them, so `docker compose up --scale scene=4` really adds
+# four renderers to one trainer, with no endpoint list anywhere. Scaled replicas take host ports from the
+# 5555-5564 range. Paths in a job (mesh, pool) are the containers' paths: keep data under ./data (= /data).
 services:
   scene:
     build: .
     command: ["python", "-m", "scene_server", "--bind", "tcp://0.0.0.0:5555", "--log-level", "INFO"]
-    ports: ["5555:5555"]
-    # load_mesh reads files on the scene server's side: mount the same data folder as the form
+    ports: ["5555-5564:5555"]
+    # load_mesh, render_pool and the feeder read and write files on the scene server's side
     volumes: ["./data:/data"]
     environment:
       PYOPENGL_PLATFORM: egl
       KEYLOC_THREADS: "1"
+      KEYLOC_FEED: "tcp://nn:5556"
+    depends_on:
+      nn:
+        condition: service_healthy
     healthcheck:
       test: ["CMD", "python", "-m", "clients.healthcheck", "tcp://127.0.0.1:5555"]
       interval: 10s
@@ -20,6 +27,8 @@ services:
     build: .
     command: ["python", "-m", "nn_server", "--bind", "tcp://0.0.0.0:5556", "--log-level", "INFO"]
     ports: ["5556:5556"]
+    # pools to train from and checkpoints to write
+    volumes: ["./data:/data"]
     environment:
       KEYLOC_THREADS: "1"
     healthcheck:

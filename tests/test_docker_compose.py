@@ -30,7 +30,9 @@ def test_service_command_port_and_healthcheck_match_the_code(name, module):
     default = importlib.import_module(f"{module}.service").DEFAULT_BIND
     assert _port(bind) == _port(default)
     host, container = svc["ports"][0].split(":")
-    assert int(host) == int(container) == _port(default)
+    assert int(container) == _port(default)
+    lo, _, hi = host.partition("-")  # a scaled service takes its host port from a range
+    assert int(lo) == _port(default) and int(hi or lo) >= int(lo)
     check = svc["healthcheck"]["test"]
     assert check[:4] == ["CMD", "python", "-m", "clients.healthcheck"]
     assert _port(check[4]) == _port(default)
@@ -63,6 +65,39 @@ def test_environment_variables_are_ones_the_code_reads():
     for svc in COMPOSE["services"].values():
         for key in svc.get("environment", {}):
             assert f'"{key}"' in code or f"'{key}'" in code, f"{key} is read nowhere in the code"
+
+
+def test_scaled_scene_services_feed_the_nn_service_by_its_compose_name():
+    feed = COMPOSE["services"]["scene"]["environment"]["KEYLOC_FEED"]
+    nn_bind = COMPOSE["services"]["nn"]["command"]
+    assert feed == f"tcp://nn:{_port(nn_bind[nn_bind.index('--bind') + 1])}"
+    host = COMPOSE["services"]["scene"]["ports"][0].split(":")[0]
+    lo, _, hi = host.partition("-")
+    assert int(hi) - int(lo) >= 3  # room for --scale scene=4
+
+
+def test_a_scene_service_started_with_keyloc_feed_asks_the_nn_service_for_work():
+    import os
+    import time
+
+    from protocol.client import Client
+
+    nn = start_service("nn_server")
+    env = dict(os.environ, KEYLOC_FEED=nn.endpoint, KEYLOC_FEED_NAME="compose-replica-1")
+    scene = start_service("scene_server", env=env)
+    try:
+        with Client(scene.endpoint) as c:
+            deadline = time.monotonic() + 20
+            while True:
+                st, _ = c.call("feed", {"action": "status"})
+                if st["feeding"] and st["state"] == "idle":  # it reached nn, which has no stream open yet
+                    break
+                assert time.monotonic() < deadline, st
+                time.sleep(0.1)
+        assert st["nn"] == nn.endpoint and st["worker"] == "compose-replica-1"
+    finally:
+        scene.kill()
+        nn.kill()
 
 
 def test_annotate_service_uses_the_cli_and_the_web_form_port():
