@@ -21,10 +21,14 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .trainer import VIS_OUTSIDE, VIS_UNKNOWN, Sample
+
+if TYPE_CHECKING:
+    from scene_server.control.bop_reader import Dataset
 
 
 @dataclass
@@ -68,8 +72,10 @@ class KeypointSetMismatch(ValueError):
     """A keypoint-set file that is not the set the dataset was made with (or whose sha256 is wrong)."""
 
 
-def check_keypoint_set(kset: KeypointSet, path: str | Path, ds, obj_id: int, n_uv: int | None) -> None:
-    """Refuse a given keypoint set that the dataset `ds` (a bop_reader.Dataset) was not made with.
+def check_keypoint_set(
+    kset: KeypointSet, path: str | Path, ds: Dataset, obj_id: int, n_uv: int | None
+) -> None:
+    """Refuse a given keypoint set that the dataset `ds` was not made with.
 
     `n_uv`: the number of keypoints in the dataset's scene_kp.json (None when it has none)."""
     from scene_server.generate.keypoints_file import canonical_sha256
