@@ -34,7 +34,18 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--kind", choices=("view", "frame"), default="view", help="view: two-stage (default); frame"
     )
-    p.add_argument("--workers", type=int, default=1, help="scene services to start when --scene is not given")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="scene services to start when --scene is not given (0: only services started with KEYLOC_FEED, "
+        "e.g. docker compose's scaled scene service)",
+    )
+    p.add_argument(
+        "--job-mesh",
+        default=None,
+        help="the mesh path as the scene services see it, when it differs (containers: /data/...)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--units", choices=("auto", "m", "mm"), default="auto")
     p.add_argument("--config", default=None, help="JSON file with RandomizationConfig fields")

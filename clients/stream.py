@@ -42,6 +42,7 @@ class StreamOptions:
     nn: str | None = None  # endpoint; None = start one on loopback
     scene: list[str] | None = None  # endpoints of running scene services; None = start `workers` of them
     nn_for_scene: str | None = None  # the NN endpoint as the scene services reach it (default: nn)
+    job_mesh: str | None = None  # the mesh path as the scene services see it (default: mesh, resolved)
     kind: str = "view"  # "view": two-stage estimator on pool views; "frame": a single network on full frames
     two_stage: dict = field(default_factory=dict)  # TwoStageConfig overrides (kind "view")
     backgrounds: str | None = None  # background photos for the NN service's compositing (kind "view")
@@ -58,6 +59,9 @@ class StreamOptions:
     ring_capacity: int = 2048
     min_fill: int = 32
     lease_timeout_s: float = 5.0
+
+
+NO_FEEDER_S = 60.0  # a stream that no scene service joins within this time stops with a clear error
 
 
 class StreamError(RuntimeError):
@@ -117,7 +121,11 @@ def stream_job(opts: StreamOptions, lm, kp_json: dict, cfg) -> dict:
     """What every scene service renders for this stream (PROTOCOL.md, train_start)."""
     job = {
         "kind": opts.kind,
-        "mesh": {"path": str(Path(opts.mesh).resolve()), "sha256": lm.sha256, "units": lm.units_chosen},
+        "mesh": {
+            "path": opts.job_mesh or str(Path(opts.mesh).resolve()),
+            "sha256": lm.sha256,
+            "units": lm.units_chosen,
+        },
         "keypoints": kp_json,
         "keypoints_sha256": kp_json["sha256"],
         "config": cfg.to_json(),
@@ -175,7 +183,8 @@ def stream(opts: StreamOptions) -> dict:
     try:
         scene_eps = list(opts.scene or [])
         if not scene_eps:
-            for _ in range(max(1, opts.workers)):
+            # workers = 0: only scene services that feed on their own (KEYLOC_FEED, docker compose) render
+            for _ in range(opts.workers):
                 s = start("scene_server")
                 started.append(s)
                 scene_eps.append(s.endpoint)
@@ -310,6 +319,12 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
                     stream_st = status.get("stream") or {}
                     if opts.frames is not None and stream_st.get("received", 0) >= opts.frames:
                         break
+                    if not stream_st.get("workers") and now - t0 > NO_FEEDER_S:
+                        failure = (
+                            f"no scene service has asked the NN service at {nn_ep} for work in {NO_FEEDER_S:.0f} s: "
+                            "start one (python -m scene_server with KEYLOC_FEED, or --scene / --workers)"
+                        )
+                        break
                     if status.get("finished"):
                         break
             if now - last_ping >= 1.0:
@@ -416,6 +431,7 @@ def options_from_args(args, config) -> StreamOptions:
         nn=args.nn,
         scene=args.scene,
         nn_for_scene=getattr(args, "nn_for_scene", None),
+        job_mesh=getattr(args, "job_mesh", None),
         kind=args.kind,
         two_stage=two_stage,
         backgrounds=args.backgrounds,

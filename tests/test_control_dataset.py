@@ -257,36 +257,24 @@ def test_unfinished_frame_is_not_listed(inputs, reference, tmp_path):
 
 
 def test_stream_mixes_in_saved_frames_by_seed_and_index(inputs, reference):
-    from clients.stream import StreamJob, _mix_source, _mixed_frame
+    from scene_server.control.feeder import mix_source, mixed_frame
 
-    job = StreamJob(
-        mesh_path=str(inputs["mesh"]),
-        units="m",
-        keypoints_xyz=inputs["xyz"].tolist(),
-        config={},
-        seed=3,
-        nn_endpoint="",
-        mix_dataset=str(reference),
-        mix_fraction=0.4,
-    )
-    mix = _mix_source(job)
-    picks = [_mixed_frame(job, mix, i) for i in range(200)]
-    assert [p is None for p in picks] == [_mixed_frame(job, mix, i) is None for i in range(200)]
+    mix = mix_source(str(reference), 0.4)
+    xyz = inputs["xyz"]
+    picks = [mixed_frame(mix, 3, i, 0.4, xyz) for i in range(200)]
+    assert [p is None for p in picks] == [mixed_frame(mix, 3, i, 0.4, xyz) is None for i in range(200)]
     n_mixed = sum(p is not None for p in picks)
     assert 50 <= n_mixed <= 110
     ds = Dataset(reference)
+    saved = {(s_, i_): ds.frame(s_, i_) for s_, i_ in ds.frames()}
     for p in picks:
         if p is None:
             continue
-        frame_id, K, uv, vis, image, prior = p
-        _, s, i, _ = frame_id.split(":")
-        f = ds.frame(int(s), int(i))
-        assert np.array_equal(uv, f.instances[0].uv) and np.array_equal(vis, f.instances[0].vis)
-        assert np.array_equal(image, ds.load_rgb(f)) and np.array_equal(K, f.K)
-        assert prior is not None and prior[0].shape == uv.shape
-
-
-# ------------------------------------------------------------------- file modes and the --out folder rules
+        K, uv, vis, image, prior_uv, prior_valid, box = p
+        f = next(f for f in saved.values() if np.array_equal(uv, f.instances[0].uv))
+        assert np.array_equal(vis, f.instances[0].vis) and np.array_equal(K, f.K)
+        assert np.array_equal(image, ds.load_rgb(f))
+        assert prior_uv is not None and prior_uv.shape == uv.shape and box == f.instances[0].bbox_obj
 
 
 def _generate(inputs, out, n: int = 1, **kw):

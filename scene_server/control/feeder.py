@@ -67,6 +67,45 @@ def frame_request(frame_id: str, K, uv, vis, image, prior_uv, prior_valid, extra
     return args, buffers
 
 
+def mix_source(dataset: str | None, fraction: float):
+    """(Dataset, its finished frames) of a saved keyloc dataset to mix into a frame stream, or None."""
+    if not dataset or fraction <= 0:
+        return None
+    from scene_server.control.bop_reader import Dataset
+
+    ds = Dataset(dataset)
+    frames = ds.frames()
+    if not frames:
+        raise ValueError(f"{dataset}: no finished frames to mix in")
+    if ds.frame(*frames[0]).instances[0].uv is None:
+        raise ValueError(f"{dataset}: no scene_kp.json (keypoint ground truth): cannot mix it in")
+    return ds, frames
+
+
+def mixed_frame(mix, seed: int, index: int, fraction: float, kp_xyz: np.ndarray):
+    """A saved frame for stream index `index` (chosen by the stream seed and the index only), or None:
+    (K, uv, vis, image, prior_uv, prior_valid, bbox_obj)."""
+    if mix is None:
+        return None
+    rng = np.random.default_rng(np.random.SeedSequence([seed, index, 1]))
+    if rng.uniform() >= fraction:
+        return None
+    from scene_server.camera import project
+    from scene_server.control.groundtruth import inside_image
+
+    ds, frames = mix
+    f = ds.frame(*frames[int(rng.integers(len(frames)))])
+    inst = f.instances[0]
+    img = ds.load_rgb(f)
+    prior_uv = prior_valid = None
+    if inst.prior_R is not None:
+        puv, pz = project(kp_xyz, f.K, inst.prior_R, inst.prior_t)
+        prior_valid = (pz > 0) & inside_image(puv, img.shape[1], img.shape[0])
+        prior_uv = np.where(np.isfinite(puv), puv, 0.0)
+    box = inst.bbox_obj if inst.bbox_obj is not None else [-1, -1, -1, -1]
+    return f.K, inst.uv, inst.vis, img, prior_uv, prior_valid, box
+
+
 class JobRenderer:
     """Renders the views or frames of one job (mesh loaded from its path and checked against its sha256)."""
 
