@@ -252,30 +252,64 @@ def _tiny(prior: bool) -> dict:
     }  # fmt: skip
 
 
-@pytest.mark.parametrize("with_joints", [True, False], ids=["pk_roked_joints", "roked_none"])
-def test_predict_with_joint_angles_and_without_over_the_protocol(panda, kps, frames, nn_service, with_joints):
-    """PK-ROKED gets the FK prior of a frame's measured joints as prior_uv; ROKED gets no prior. Both return
-    one keypoint per joint origin, and the service reports whether the prior was used."""
+def _in_image(uv: np.ndarray, valid: np.ndarray, w: int = 160, h: int = 120) -> np.ndarray:
+    return valid & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+
+
+def test_predict_with_joint_angles_over_the_protocol_follows_the_prior(
+    panda, kps, frames, nn_service, tmp_path
+):
+    """A PK network gets the FK prior of a frame's measured joints as prior_uv: its keypoints (one per joint
+    origin) follow that prior, and move with it when the joint angles change. The network is one that has learnt
+    to trust an exact prior (tests/_strong_robot.py), so its keypoints must land on the prior sent."""
+    from _strong_robot import save_prior_following_net
+
     from protocol.client import Client
 
     cfg, gts = frames
     gt = gts[0]
-    c = Client(nn_service)
-    try:
-        c.call("load", {"config": _tiny(with_joints)}, timeout_s=60)
-        bufs = {"image": gt.rgb}
-        if with_joints:
-            R, t = gt.params.prior_pose()
-            doc = {"type": "joints", "names": gt.params.joint_names, "positions": gt.params.q_measured}
-            uv, valid, _ = prior_from_joints(doc, panda, kps, cfg.K(), R, t)
-            bufs.update(prior_uv=uv, prior_valid=valid)
-        res, _ = c.call("predict", {}, bufs, timeout_s=60)
-    finally:
-        c.close()
-    assert res["model"]["uses_priors"] is with_joints and res["model"]["prior_used"] is with_joints
-    assert len(res["keypoints"]) == 7
+    R, t = gt.params.prior_pose()
+    q = np.asarray(gt.params.q_measured, dtype=float)
+    # other joint angles: the shoulder and the elbow swing (kept within the limits)
+    q2 = np.clip(q + [0.0, 0.6, 0.0, 0.6, 0.0, 0.0, 0.0, 0.0], panda.lower, panda.upper)
+    priors = []
+    for qq in (q, q2):
+        doc = {"type": "joints", "names": gt.params.joint_names, "positions": qq.tolist()}
+        priors.append(prior_from_joints(doc, panda, kps, cfg.K(), R, t)[:2])
+    ckpt = save_prior_following_net(tmp_path / "pk.ckpt", "", [f"j{i}" for i in range(7)])
+    with Client(nn_service) as c:
+        c.call("load", {"path": str(ckpt)}, timeout_s=60)
+        got = []
+        for uv, valid in priors:
+            res, _ = c.call(
+                "predict", {"t": 1}, {"image": gt.rgb, "prior_uv": uv, "prior_valid": valid}, timeout_s=60
+            )
+            assert res["model"]["uses_priors"] is True and len(res["keypoints"]) == 7
+            got.append(np.array([k["uv"] for k in res["keypoints"]]))
+    (uv1, ok1), (uv2, ok2) = priors
+    ok = _in_image(uv1, ok1) & _in_image(uv2, ok2)
+    assert ok.sum() >= 5
+    moved = np.linalg.norm(uv2 - uv1, axis=1)[ok]
+    assert np.median(moved) > 5.0  # the second prior is elsewhere...
+    for (uv, _), pred in zip(priors, got):
+        assert np.max(np.linalg.norm(pred - uv, axis=1)[ok]) < 2.0  # ...and each answer lands on its prior
+
+
+def test_predict_without_prior_channels_over_the_protocol_cannot_use_a_prior(frames, nn_service):
+    """ROKED (no prior channels) returns one keypoint per joint origin, and a prior sent anyway changes nothing."""
+    from protocol.client import Client
+
+    _, gts = frames
+    gt = gts[0]
+    with Client(nn_service) as c:
+        c.call("load", {"config": _tiny(False)}, timeout_s=60)
+        res, _ = c.call("predict", {}, {"image": gt.rgb}, timeout_s=60)
+        bufs = {"image": gt.rgb, "prior_uv": gt.prior_uv, "prior_valid": gt.prior_valid}
+        res2, _ = c.call("predict", {}, bufs, timeout_s=60)
+    assert res["model"]["uses_priors"] is False and len(res["keypoints"]) == 7
     uv = np.array([k["uv"] for k in res["keypoints"]])
     assert np.all(np.isfinite(uv)) and np.all((uv > -1) & (uv < 161))
+    assert res2["keypoints"] == res["keypoints"]
 
 
 def test_a_joint_prior_file_round_trip_for_predict(panda, kps, tmp_path):

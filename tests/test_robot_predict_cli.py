@@ -9,6 +9,7 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from _strong_robot import save_prior_following_net
 
 from scene_server.geometry import look_at
 from tests.conftest import REPO
@@ -18,7 +19,6 @@ READY = [0, -0.785, 0, -2.356, 0, 1.571, 0.785, 0.0]
 
 @pytest.fixture(scope="module")
 def robot_files(shared_data, tmp_path_factory, scene_service, nn_service):
-    from protocol.client import Client
     from scene_server.control.robot_frames import robot_objects
     from scene_server.generate.robot_keypoints import joint_origin_keypoints, keypoint_set, urdf_sha256
     from scene_server.render import Renderer
@@ -40,40 +40,76 @@ def robot_files(shared_data, tmp_path_factory, scene_service, nn_service):
     with Renderer(640, 480) as r:
         rgb = r.render(objects, K).rgb
     cv2.imwrite(str(tmp / "frame.png"), rgb[:, :, ::-1])
-    # an (untrained) PK-ROKED checkpoint for this keypoint set, written by the NN service's own `save`
-    config = {
-        "model_config": {"name": "roked", "num_keypoints": 7, "output_stride": 16, "decoder_features": [16],
-                         "prior_channels": True},
-        "input": {"height": 64, "width": 64},
-        "keypoints_sha256": ks.sha256,
-        "keypoint_names": ks.names,
-    }  # fmt: skip
-    with Client(nn_service) as c:
-        c.call("load", {"config": config}, timeout_s=120)
-        c.call("save", {"path": str(tmp / "pk.ckpt")}, timeout_s=120)
+    # A PK network that trusts its prior (tests/_strong_robot.py), as a checkpoint for this keypoint set
+    save_prior_following_net(tmp / "pk.ckpt", ks.sha256, ks.names)
     return tmp
 
 
-def _predict(tmp, scene, nn, prior="joints.json"):
+def _predict(tmp, scene, nn, prior="joints.json", camera="cam.json"):
     cmd = [sys.executable, "-m", "clients.cli", "predict", "--model", str(tmp / "pk.ckpt"), "--image",
-           str(tmp / "frame.png"), "--camera", str(tmp / "cam.json"), "--keypoints", str(tmp / "kp.json"),
-           "--prior", str(tmp / prior), "--out", str(tmp / "result.json"), "--mc", "2", "--pnp", "sqpnp",
+           str(tmp / "frame.png"), "--camera", str(tmp / camera), "--keypoints", str(tmp / "kp.json"),
+           "--prior", str(tmp / prior), "--out", str(tmp / "result.json"), "--mc", "1", "--pnp", "sqpnp",
            "--min-score", "0", "--scene", scene, "--nn", nn]  # fmt: skip
     return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+
+
+def _angle_deg(Ra, Rb) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(Ra) @ np.asarray(Rb).T) - 1) / 2, -1, 1))))
 
 
 def test_predict_with_joint_angles_gives_a_camera_to_base_pose_and_fused_keypoints(
     robot_files, scene_service, nn_service
 ):
     out = _predict(robot_files, scene_service, nn_service)
-    assert out.returncode in (0, 2), out.stderr[-2000:]  # 2: an untrained net may leave PnP without a pose
+    assert out.returncode == 0, out.stderr[-2000:]  # a pose
     res = json.loads((robot_files / "result.json").read_text())
-    assert res["pose"]["frame"] == "T_cam_base"
+    assert res["pose"]["frame"] == "T_cam_base" and res["pose"]["success"]
     assert res["joints"]["positions"] == pytest.approx(READY)
+    # T_cam_base is the camera the frame was rendered with (the net puts the keypoints at the FK prior, and PnP
+    # against the joints' FK points recovers the camera; measured 1.3 deg, 1 cm)
+    cam = json.loads((robot_files / "cam.json").read_text())["T_cam_base"]
+    assert _angle_deg(res["pose"]["R"], cam["R"]) < 3.0
+    assert np.linalg.norm(np.subtract(res["pose"]["t"], cam["t"])) < 0.05
     assert [k["name"] for k in res["keypoints"]] == [f["name"] for f in res["fused"]]
     for det, fu in zip(res["keypoints"], res["fused"]):
         # the fused covariance is the Gaussian product's: never larger than the detection's
         assert np.trace(fu["cov"]) <= np.trace(det["cov"]) + 1e-9
+
+
+def test_predict_follows_the_prior_joints_and_calibration(
+    robot_files, shared_data, scene_service, nn_service
+):
+    # Another prior: other joint angles, and a camera file whose T_cam_base is 9 deg and 30 cm off. The keypoints
+    # move to the FK projection of the new joints through the new T_cam_base (computed here), and PnP against the
+    # new joints' FK points returns the new T_cam_base, not the first one.
+    from scene_server.convert.refine import so3_exp
+    from scene_server.convert.robot import project_keypoints
+    from scene_server.generate.robot_keypoints import load_link_keypoints
+    from scene_server.robot import load_robot
+
+    cam = json.loads((robot_files / "cam.json").read_text())
+    R0, t0 = np.array(cam["T_cam_base"]["R"]), np.array(cam["T_cam_base"]["t"])
+    R1, t1 = so3_exp(np.radians([4.0, 8.0, -3.0])) @ R0, t0 + [0.12, -0.08, 0.25]
+    cam["T_cam_base"] = {"R": R1.tolist(), "t": t1.tolist()}
+    (robot_files / "cam2.json").write_text(json.dumps(cam))
+    q = [0.2, -0.5, 0.3, -2.2, 0.0, 1.9, 0.785, 0.0]
+    names = json.loads((robot_files / "joints.json").read_text())["names"]
+    (robot_files / "joints2.json").write_text(json.dumps({"type": "joints", "names": names, "positions": q}))
+    out = _predict(robot_files, scene_service, nn_service, prior="joints2.json", camera="cam2.json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads((robot_files / "result.json").read_text())
+    assert res["joints"]["positions"] == pytest.approx(q)
+    _, kps = load_link_keypoints(robot_files / "kp.json")
+    panda = load_robot(shared_data / "franka_panda" / "urdf" / "panda.urdf")
+    want = project_keypoints(panda, np.array(q), [k.link for k in kps], np.array([k.xyz for k in kps]),
+                             np.array(cam["K"]), R1, t1)  # fmt: skip
+    first = project_keypoints(panda, np.array(READY), [k.link for k in kps], np.array([k.xyz for k in kps]),
+                              np.array(cam["K"]), R0, t0)  # fmt: skip
+    uv = np.array([k["uv"] for k in res["keypoints"]])
+    assert np.median(np.linalg.norm(want - first, axis=1)) > 30  # the two priors are far apart...
+    assert np.median(np.linalg.norm(uv - want, axis=1)) < 5  # ...and the keypoints follow the new one
+    assert _angle_deg(res["pose"]["R"], R1) < 3.0 and np.linalg.norm(res["pose"]["t"] - t1) < 0.05
+    assert _angle_deg(res["pose"]["R"], R0) > 6.0 and np.linalg.norm(res["pose"]["t"] - t0) > 0.2
 
 
 def test_a_joint_outside_its_limits_is_refused_by_name(robot_files, scene_service, nn_service):
