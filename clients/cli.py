@@ -10,7 +10,9 @@ import sys
 
 from protocol import keyloc_version
 
-COMMANDS = ("seed", "annotate", "generate", "pool", "stream", "train", "predict", "evaluate", "score", "demo")
+COMMANDS = (
+    "seed", "annotate", "generate", "pool", "stream", "train", "export", "predict", "evaluate", "score", "demo",
+)  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
