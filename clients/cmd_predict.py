@@ -12,18 +12,26 @@ each image uses its own cam_K and --camera is not needed.
 --pnp takes "[ransac+]METHOD[+lm|+weighted]", METHOD one of epnp_iterative (default, DREAM: EPnP then
 ITERATIVE), iterative, epnp, sqpnp, p3p, ap3p, ippe, dls, upnp (dls and upnp run EPnP: OpenCV 5 removed them).
 
+--runtime onnx runs the two-stage estimator locally with onnxruntime on a `keyloc export` folder (--model DIR;
+no services, no torch; docs/formats.md "ONNX export"); the result has the same schema. Unless --pnp, --ransac-px
+or --min-score are given, its PnP is the two-stage one (ransac+epnp_iterative+lm at 5 px, min score 0).
+
 Exit status: 0 with a pose, 2 when no pose was found (too few usable keypoints or a failed solve), 1 on errors.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
 from pathlib import Path
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+# The defaults of --pnp, --ransac-px and --min-score; with --runtime onnx, left at these values they give way to
+# the two-stage estimator's own (pipeline.TWO_STAGE_PNP at 5 px, min score 0).
+PNP_DEFAULT, RANSAC_PX_DEFAULT, MIN_SCORE_DEFAULT = "epnp_iterative", 8.0, 0.1
 
 
 def add_parser(subparsers) -> None:
@@ -33,7 +41,16 @@ def add_parser(subparsers) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--model", required=True, help="checkpoint (keyloc.ckpt)")
+    p.add_argument(
+        "--model", required=True, help="checkpoint (keyloc.ckpt); with --runtime onnx an export folder"
+    )
+    p.add_argument(
+        "--runtime",
+        choices=("service", "onnx"),
+        default="service",
+        help="service: the NN and scene services (default); onnx: onnxruntime in this process (two-stage models "
+        "exported by keyloc export)",
+    )
     p.add_argument("--image", required=True, help="image file, or a folder of images (batch)")
     p.add_argument(
         "--camera",
@@ -50,11 +67,16 @@ def add_parser(subparsers) -> None:
         help="MC-dropout passes t (1 = deterministic; default 20, 1 for resnet_reg)",
     )
     p.add_argument(
-        "--pnp", default="epnp_iterative", help="[ransac+]METHOD[+lm|+weighted] (default epnp_iterative)"
+        "--pnp", default=PNP_DEFAULT, help="[ransac+]METHOD[+lm|+weighted] (default epnp_iterative)"
     )
-    p.add_argument("--ransac-px", type=float, default=8.0, help="RANSAC inlier threshold in px (default 8)")
     p.add_argument(
-        "--min-score", type=float, default=0.1, help="drop keypoints scoring below this (default 0.1)"
+        "--ransac-px", type=float, default=RANSAC_PX_DEFAULT, help="RANSAC inlier threshold in px (default 8)"
+    )
+    p.add_argument(
+        "--min-score",
+        type=float,
+        default=MIN_SCORE_DEFAULT,
+        help="drop keypoints scoring below this (default 0.1)",
     )
     p.add_argument(
         "--cov-method", default=None, help="NN covariance method (moments, moments_paper, explicit, ...)"
@@ -175,12 +197,36 @@ def _add_robot_fields(result: dict, robot) -> None:
         )
 
 
+@contextlib.contextmanager
+def _predictor(args, keypoints, config):
+    """The service Predictor (both services, started on loopback unless given), or with --runtime onnx the
+    in-process OnnxPredictor (clients/onnx_predict.py: onnxruntime, no torch)."""
+    if args.runtime == "onnx":
+        from .onnx_predict import OnnxPredictor
+
+        if args.pnp == PNP_DEFAULT and args.ransac_px == RANSAC_PX_DEFAULT:
+            config.pnp = None  # OnnxPredictor's default: ransac+epnp_iterative+lm at 5 px
+        if args.min_score == MIN_SCORE_DEFAULT:
+            config.min_score = None  # its default: 0 (RANSAC decides)
+
+        with OnnxPredictor(args.model, keypoints, config) as predictor:
+            yield predictor
+        return
+    from scene_server.convert.pipeline import Predictor
+
+    from .services import services
+
+    with (
+        services(args.scene, args.nn) as (scene_ep, nn_ep),
+        Predictor(scene_ep, nn_ep, args.model, keypoints, config) as predictor,
+    ):
+        yield predictor
+
+
 def run(args) -> int:
     from protocol.client import RemoteError, ServiceTimeout
     from scene_server.camera import CameraFileError, load_camera
-    from scene_server.convert.pipeline import PnPSpec, PredictConfig, Predictor, load_keypoint_set, load_prior
-
-    from .services import services
+    from scene_server.convert.pipeline import PnPSpec, PredictConfig, load_keypoint_set, load_prior
 
     image_path = Path(args.image)
     if not image_path.exists():
@@ -248,10 +294,7 @@ def run(args) -> int:
     status = 0
     written: list[str] = []
     try:
-        with (
-            services(args.scene, args.nn) as (scene_ep, nn_ep),
-            Predictor(scene_ep, nn_ep, args.model, keypoints, config) as predictor,
-        ):
+        with _predictor(args, keypoints, config) as predictor:
             for img_path in images:
                 if bop_scene:
                     camera = cameras[img_path.stem]
