@@ -11,8 +11,11 @@ import pytest
 
 from tests.conftest import REPO
 
+# onnx_predict's quick mode costs about 13 s here (torch.onnx.export imports torch._dynamo and onnx): its
+# measuring loop runs instead in tests/test_onnx_export.py, on that file's exported model.
+NOT_HERE = {"run_all.py", "onnx_predict.py"}
 SCRIPTS = sorted(
-    p for p in (REPO / "bench").glob("*.py") if not p.name.startswith("_") and p.name != "run_all.py"
+    p for p in (REPO / "bench").glob("*.py") if not p.name.startswith("_") and p.name not in NOT_HERE
 )
 
 

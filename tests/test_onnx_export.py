@@ -501,3 +501,21 @@ def test_export_refuses_what_is_not_a_two_stage_checkpoint(fitted, tmp_path, cap
     fitted.model.kp.save(single)  # a keypoint-stage checkpoint alone: no localiser
     err = _one_line_error(capsys, main(["export", "--model", str(single), "--out", str(tmp_path / "o")]))
     assert str(single) in err and "two-stage" in err
+
+
+def test_the_latency_benchmarks_loop_runs_on_the_exported_model(fitted, monkeypatch):
+    """bench/onnx_predict.py's measure() (its --quick mode is left out of test_bench_quick.py: the export's
+    imports make it slow), one pair on this file's model: finite positive latencies for both paths."""
+    import importlib.util
+
+    from scene_server.camera import load_camera
+
+    monkeypatch.syspath_prepend(str(REPO / "bench"))  # the bench scripts import their _common module by name
+    spec = importlib.util.spec_from_file_location("bench_onnx_predict", REPO / "bench" / "onnx_predict.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    cam = load_camera(fitted.tmp / "cam.json")
+    on, tb, ratio = bench.measure(
+        fitted.model, fitted.keypoints, fitted.frames[0].image, cam, fitted.onnx, 1, 1
+    )
+    assert on > 0 and tb > 0 and np.isfinite(ratio) and ratio > 0
