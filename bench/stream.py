@@ -6,9 +6,7 @@
     figure: steps/s of (a) / steps/s of (b), goal >= 0.95 (the socket must not slow training down);
     (a) and (b) alternate A B A B and the ratio is the median of the pairs (2 shared cores: a lone measurement
     in a quiet moment would look better than it is);
-(c) the live renderer: `keyloc stream` with 1 and 2 scene workers into one nn_server: steps/s, frames/s and the
-    fresh-sample fraction. On 2 cores this is bounded by CPU contention (renderer vs trainer), not by the
-    socket: reported, no goal.
+(scale-out, scene services feeding one trainer: bench/scale.py).
 
 Model: the default hourglass (1 stack, 64 features), 128x128 input, batch 8; frames 160x120.
 
@@ -47,7 +45,7 @@ FEEDER = r"""
 import sys, time, numpy as np
 sys.path.insert(0, sys.argv[3])
 from protocol.client import Client
-from clients.stream import train_frame_request, send_frame
+from scene_server.control.feeder import frame_request
 d = np.load(sys.argv[2], allow_pickle=False)
 imgs, uvs, viss, K = d["images"], d["uv"], d["vis"], d["K"]
 c = Client(sys.argv[1])
@@ -55,8 +53,9 @@ i = 0
 extra = {k: v for k, v in __import__("json").loads(sys.argv[4]).items()}
 while True:
     j = i % len(imgs)
-    args, bufs = train_frame_request(f"feed:{i}", K, uvs[j], viss[j], imgs[j], extra_args=extra)
-    send_frame(c, args, bufs)
+    args, bufs = frame_request(f"feed:{i}", K, uvs[j], viss[j], imgs[j], None, None, extra)
+    while not c.call("train_frame", args, bufs)[0].get("accepted", True):
+        time.sleep(0.02)
     i += 1
 """
 
@@ -179,39 +178,6 @@ def run_inprocess_clean(frames: Path, warm_s: float, window_s: float) -> float:
         return pool.apply(run_inprocess, (frames, warm_s, window_s))
 
 
-def run_live(mesh, kp, cfg, workers: int, seconds: float) -> dict:
-    from clients.services import start
-    from clients.stream import StreamOptions, stream
-
-    nn = start("nn_server")
-    try:
-        with tempfile.TemporaryDirectory() as d:
-            s = stream(
-                StreamOptions(
-                    mesh=str(mesh),
-                    keypoints=str(kp),
-                    out=str(Path(d) / "m.pt"),
-                    minutes=seconds / 60.0,
-                    workers=workers,
-                    units="m",
-                    config=cfg,
-                    nn=nn.endpoint,
-                    train_args=NN_CFG,
-                    save_every_s=1e9,
-                    progress=False,
-                )
-            )
-    finally:
-        nn.stop()
-    st = s["status"] or {}
-    return {
-        "frames_per_s": s["frames_per_s"],
-        "steps_per_s": st.get("steps_per_s") or 0.0,
-        "fresh_fraction": st.get("fresh_fraction") or 0.0,
-        "frames": s["frames_sent"],
-    }
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
@@ -219,7 +185,7 @@ def main(argv=None) -> int:
     warm, window = (2.0, 4.0) if a.quick else (5.0, 20.0)
     rounds = 1 if a.quick else 2
     with tempfile.TemporaryDirectory() as d:
-        frames, mesh, kp, cfg = prerender(Path(d))
+        frames, _mesh, _kp, _cfg = prerender(Path(d))
         pairs = []
         for _ in range(rounds):
             sa = run_socket(frames, warm, window)
@@ -229,21 +195,9 @@ def main(argv=None) -> int:
                 f"(a) over ZeroMQ: {sa:.2f} steps/s   (b) in-process: {sb:.2f} steps/s   ratio {sa / sb:.3f}"
             )
         ratio = statistics.median(x / y for x, y in pairs)
-        live = {}
-        for w in (1,) if a.quick else (1, 2):
-            live[w] = run_live(mesh, kp, cfg, w, 10.0 if a.quick else 60.0)
-            r = live[w]
-            print(
-                f"(c) live, {w} worker(s): {r['frames_per_s']:.2f} frames/s sent, {r['steps_per_s']:.2f} steps/s, "
-                f"fresh fraction {r['fresh_fraction']:.2f} ({r['frames']} frames)"
-            )
     sa = statistics.median(p[0] for p in pairs)
     sb = statistics.median(p[1] for p in pairs)
-    note = "hourglass 64 features, 128x128 input, batch 8, 1 torch thread; frames 160x120; " + "; ".join(
-        f"live {w} worker(s): {r['frames_per_s']:.2f} frames/s, {r['steps_per_s']:.2f} steps/s, "
-        f"fresh {r['fresh_fraction']:.2f}"
-        for w, r in live.items()
-    )
+    note = "hourglass 64 features, 128x128 input, batch 8, 1 torch thread; frames 160x120"
     emit(
         "stream_socket_vs_inprocess",
         sa,

@@ -127,12 +127,12 @@ def handle_train_start(args: dict, buffers: dict) -> tuple[dict, dict]:
         minutes = V.get_float(args, "minutes", lo=1e-3, hi=MAX_MINUTES)
         source = V.get_str(args, "source", choices=("pool", "stream"))
         stages = args.get("stages", ["keypoints", "localizer"])
-        if (
-            not isinstance(stages, list)
-            or not stages
-            or any(s not in ("keypoints", "localizer") for s in stages)
-        ):
-            raise _bad("stages", "must be a non-empty list of 'keypoints' and/or 'localizer'")
+        if not isinstance(stages, list) or any(s not in ("keypoints", "localizer") for s in stages):
+            raise _bad(
+                "stages", "must be a list of 'keypoints' and/or 'localizer' ([]: a sink, for benchmarks)"
+            )
+        if not stages and source != "stream":
+            raise _bad("stages", "an empty list (a sink that trains nothing) needs source 'stream'")
         backgrounds = args.get("backgrounds")
         if backgrounds is not None:
             backgrounds = V.get_str(args, "backgrounds")
@@ -156,7 +156,8 @@ def handle_train_start(args: dict, buffers: dict) -> tuple[dict, dict]:
             cap = V.get_int(args, "ring_capacity", 2048, lo=8, hi=1_000_000)
             fill = V.get_int(args, "min_fill", 32, lo=1, hi=cap)
             timeout = V.get_float(args, "lease_timeout_s", 10.0, lo=0.5, hi=3600.0)
-            src = TS.ring = RingViews(cap, fill)
+            # a sink (no stage) never samples, so it must not throttle the renderers
+            src = TS.ring = RingViews(cap, fill, fresh_max=64 if stages else 1 << 62)
             TS.open_stream({**job, "kind": "view"}, frames, timeout)
         try:
             session = TwoStageSession(m, src, minutes * 60.0, backgrounds=backgrounds, stages=tuple(stages))

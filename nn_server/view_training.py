@@ -334,7 +334,8 @@ class TwoStageSession:
         return any(loop.running() for loop in self.loops.values())
 
     def finished(self) -> bool:
-        return all(loop.done() for loop in self.loops.values())
+        """Every stage used its budget (a sink without stages never finishes: it is stopped)."""
+        return bool(self.loops) and all(loop.done() for loop in self.loops.values())
 
     def save(self, path) -> object:
         self.sync_elapsed()
@@ -343,7 +344,7 @@ class TwoStageSession:
     def status(self) -> dict:
         st = {name: loop.status() for name, loop in self.loops.items()}
         err = next((s["error"] for s in st.values() if s["error"]), None)
-        kp = st.get("keypoints") or next(iter(st.values()))
+        kp = st.get("keypoints") or next(iter(st.values()), {"step": 0, "loss": None, "steps_per_s": None})
         out = {
             "kind": "two_stage",
             "training": self.running(),

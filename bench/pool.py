@@ -1,0 +1,161 @@
+"""Pool rendering: views/s of keyloc's pool renderer against a bare single-sample pyrender loop rendering the same
+windows, in the same run (disk writes excluded), and the render_pool op through a real scene service.
+
+- keyloc: scene_server.control.pool.ViewRenderer.view(i): sample the frame, place the 64-px-grid window, render
+  RGB + depth (one single-sample pass), cut the patch, ray-cast the keypoints' visibility.
+- baseline: a bare pyrender OffscreenRenderer (single-sample framebuffer patch) with the scene built once, set_pose
+  per view, the same window size and the same camera (K with the principal point shifted, + 0.5), the same lights
+  count (one directional light), returning RGB and depth: what rendering alone costs.
+- the op: render_pool without `out` (32 views per call, RGBA patches back as buffers) through a scene_server
+  process, against the in-process renderer: what the service adds.
+Rounds alternate keyloc / baseline; each figure is the median of the per-round ratios. Goal >= 0.9.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from _common import emit, median_ratio
+
+from scene_server import gl
+
+pyrender = gl.import_pyrender()
+
+from scene_server.assets import default_object_path  # noqa: E402
+from scene_server.control.pool import ViewRenderer, hull_vertices, view_window  # noqa: E402
+from scene_server.control.randomize import RandomizationConfig, for_mesh, sample_frame  # noqa: E402
+from scene_server.mesh import load_mesh  # noqa: E402
+
+GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+class Bare:
+    """pyrender alone: one scene, one node, set_pose and a new camera per view, viewport resized per window."""
+
+    def __init__(self, mesh) -> None:
+        self.r = pyrender.OffscreenRenderer(128, 128)
+        gl.patch_renderer(self.r._renderer)
+        gl.set_samples(self.r._renderer, 0)
+        self.scene = pyrender.Scene(ambient_light=[0.2, 0.2, 0.2])
+        self.node = self.scene.add(pyrender.Mesh.from_trimesh(mesh))
+        self.scene.add(pyrender.DirectionalLight(intensity=2.0), pose=GL_FROM_CV)
+        self.cam = None
+
+    def view(self, K, R, t, x0, y0, side):
+        if self.cam is not None:
+            self.scene.remove_node(self.cam)
+        cam = pyrender.IntrinsicsCamera(
+            K[0, 0], K[1, 1], K[0, 2] - x0 + 0.5, K[1, 2] - y0 + 0.5, znear=0.05, zfar=5.0
+        )
+        self.cam = self.scene.add(cam, pose=GL_FROM_CV)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        self.scene.set_pose(self.node, T)
+        self.r.viewport_width = self.r.viewport_height = side
+        return self.r.render(self.scene)
+
+    def close(self) -> None:
+        self.r.delete()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args()
+    rounds, n = (1, 8) if a.quick else (7, 64)
+    lm = load_mesh(default_object_path(), "m")
+    cfg = for_mesh(
+        RandomizationConfig(width=640, height=480, fx=615.0, fy=615.0, cx=319.5, cy=239.5,
+                            distance_range_m=(0.25, 0.4), rotation_mode="upright"),
+        lm.mesh,
+    )  # fmt: skip
+    kp = np.asarray(lm.mesh.vertices, np.float64)[::14]
+    vr = ViewRenderer(lm.mesh, kp, cfg, seed=0)
+    hull = hull_vertices(lm.mesh)
+    frames = []
+    for i in range(n):
+        p = sample_frame(cfg, 0, i)
+        R, t = p.pose()
+        frames.append((p.K_array(), R, t, *view_window(hull, p.K_array(), R, t, 640, 480)))
+    bare = Bare(lm.mesh)
+    vr.view(0)
+    bare.view(*frames[0])
+    pairs = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for i in range(n):
+            vr.view(i)
+        a_rate = n / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for f in frames:
+            bare.view(*f)
+        b_rate = n / (time.perf_counter() - t0)
+        pairs.append((a_rate, b_rate))
+    emit(
+        "pool views: keyloc (render + GT ray cast + patch) vs bare pyrender, same windows",
+        round(float(np.median([p[0] for p in pairs])), 1),
+        round(float(np.median([p[1] for p in pairs])), 1),
+        "views/s",
+        "ratio >= 0.9",
+        round(median_ratio(pairs), 3),
+        f"demo object 640x480, windows {min(f[5] for f in frames)}-{max(f[5] for f in frames)} px, one thread",
+        "bare pyrender, single-sample",
+    )
+    bare.close()
+
+    from clients.services import start
+    from protocol.client import Client
+
+    svc = start("scene_server")
+    try:
+        import json
+
+        c = Client(svc.endpoint)
+        mesh_id = c.call("load_mesh", {"path": str(default_object_path()), "units": "m"}, timeout_s=120)[0][
+            "mesh_id"
+        ]
+        from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef
+
+        ks = KeypointSet(MeshRef(lm.path, lm.sha256, lm.scale_to_m),
+                         [Keypoint(f"kp{j}", [float(x) for x in p], None, "manual") for j, p in enumerate(kp)])  # fmt: skip
+        args = {
+            "mesh_id": mesh_id,
+            "keypoints": json.loads(json.dumps(ks.to_json())),
+            "config": cfg.to_json(),
+        }
+        batch = 32 if not a.quick else 8
+
+        def op_rate() -> float:
+            t0 = time.perf_counter()
+            for s in range(0, n, batch):
+                c.call("render_pool", {**args, "start": s, "stop": min(n, s + batch)}, timeout_s=120)
+            return n / (time.perf_counter() - t0)
+
+        def local_rate() -> float:
+            t0 = time.perf_counter()
+            for i in range(n):
+                vr.view(i)
+            return n / (time.perf_counter() - t0)
+
+        op_rate()
+        pairs = [(op_rate(), local_rate()) for _ in range(max(1, rounds // 2))]
+        emit(
+            "render_pool op (32 views per call, patches as buffers) vs the same renderer in-process",
+            round(float(np.median([p[0] for p in pairs])), 1),
+            round(float(np.median([p[1] for p in pairs])), 1),
+            "views/s",
+            "report",
+            round(median_ratio(pairs), 3),
+            "a real scene_server process on loopback",
+            "keyloc ViewRenderer in-process",
+        )
+        c.close()
+    finally:
+        svc.stop()
+        vr.close()
+
+
+if __name__ == "__main__":
+    main()

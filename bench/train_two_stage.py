@@ -1,0 +1,133 @@
+"""The two-stage trainer's throughput: steps/s of the keypoint stage's StageLoop (its compositing thread feeding
+the training thread, as on the NN service) against a bare PyTorch loop on the same network, optimiser and
+batches, in the same run (goal >= 0.95); and its GFLOP/s against a dense matmul peak at the same thread count.
+
+- keyloc: nn_server.two_stage.StageLoop over a pool on disk (composites made on the fly), the default CropNet,
+  batch 16, 128x128, AdamW, one torch thread, fp32 channels_last (this CPU has no native bf16).
+- baseline: the same Trainer's model and optimiser in a plain loop over 8 pre-made batches (no data work, no
+  schedule, no clipping): forward, loss, backward, step.
+- GFLOP/s: 3 x the forward FLOPs (torch.utils.flop_counter) x batch x steps/s; the peak is torch.mm of 2048x2048
+  in fp32 (and bf16) at one thread.
+Rounds alternate; the figure is the median of the per-round ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import numpy as np
+from _common import emit, median_ratio
+
+from scene_server import gl
+
+gl.import_pyrender()
+
+import torch  # noqa: E402
+
+
+def mm_gflops(dtype) -> float:
+    a = torch.randn(2048, 2048, dtype=dtype)
+    b = torch.randn(2048, 2048, dtype=dtype)
+    torch.mm(a, b)
+    t0 = time.perf_counter()
+    n = 3
+    for _ in range(n):
+        torch.mm(a, b)
+    return 2 * 2048**3 * n / (time.perf_counter() - t0) / 1e9
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    import cv2
+
+    cv2.setNumThreads(1)
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from clients.stream import object_geometry
+    from nn_server import composite as CP
+    from nn_server.two_stage import ObjectGeometry, StageLoop, TwoStage, TwoStageConfig
+    from nn_server.view_training import PoolViews
+    from scene_server.assets import default_object_path
+    from scene_server.control.pool import PoolSpec, ViewRenderer, pool_manifest
+    from scene_server.control.pool_format import write_manifest
+    from scene_server.control.randomize import RandomizationConfig, for_mesh
+    from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef
+    from scene_server.mesh import load_mesh
+
+    rounds, seconds, n_views = (1, 3.0, 64) if a.quick else (5, 30.0, 256)
+    lm = load_mesh(default_object_path(), "m")
+    cfg = for_mesh(RandomizationConfig(width=640, height=480, fx=615.0, fy=615.0, cx=319.5, cy=239.5,
+                                       distance_range_m=(0.25, 0.4), rotation_mode="upright"), lm.mesh)  # fmt: skip
+    kp = np.asarray(lm.mesh.vertices, np.float64)[::14]
+    ks = KeypointSet(MeshRef(lm.path, lm.sha256, lm.scale_to_m),
+                     [Keypoint(f"kp{j}", [float(x) for x in p], None, "manual") for j, p in enumerate(kp)])  # fmt: skip
+    tmp = tempfile.mkdtemp(prefix="keyloc_bench_train_")
+    write_manifest(tmp, pool_manifest(PoolSpec(lm.sha256, "m", ks.sha256, cfg.to_json(), 0), n_views, lm,
+                                      ks.to_json(), "bench"), ks.to_json())  # fmt: skip
+    vr = ViewRenderer(lm.mesh, kp, cfg, 0)
+    for s in range((n_views + 63) // 64):
+        vr.shard(tmp, s, n_views)
+    vr.close()
+    views = PoolViews(tmp)
+    model = TwoStage(TwoStageConfig(), ks.names, ks.sha256, kp, ObjectGeometry(**object_geometry(lm)))
+    tr = model.kp
+    bd = CP.Backdrops(None)
+    rng = np.random.default_rng(0)
+    batches = [model.keypoint_batch([views.get(int(i)) for i in rng.integers(0, len(views), 16)], rng, bd)
+               for _ in range(8)]  # fmt: skip
+    with FlopCounterMode(display=False) as fc:
+        tr.model(batches[0]["x"][:1])
+    gflop_fwd = fc.get_total_flops() / 1e9
+
+    def bare_rate() -> float:
+        tr.model.train()
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            b = batches[n % len(batches)]
+            loss = tr.loss(tr.model(b["x"]), b)
+            tr.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            tr.optimizer.step()
+            n += 1
+        return n / (time.perf_counter() - t0)
+
+    def make(rng_):
+        return model.keypoint_batch([views.get(int(i)) for i in rng_.integers(0, len(views), 16)], rng_, bd)
+
+    def loop_rate() -> tuple[float, float]:
+        loop = StageLoop("keypoints", tr, make, seconds)
+        loop.start()
+        loop.join()
+        st = loop.status()
+        return st["steps_this_session"] / st["elapsed_s"], st["data_wait_fraction"]
+
+    bare_rate()  # warm-up
+    pairs, waits = [], []
+    for _ in range(rounds):
+        k, w = loop_rate()
+        pairs.append((k, bare_rate()))
+        waits.append(w)
+    k_rate = float(np.median([p[0] for p in pairs]))
+    gflops = 3 * gflop_fwd * 16 * k_rate
+    peak32, peak16 = mm_gflops(torch.float32), mm_gflops(torch.bfloat16)
+    emit(
+        "two-stage trainer (keypoint StageLoop with compositing thread) vs bare PyTorch loop",
+        round(k_rate, 3),
+        round(float(np.median([p[1] for p in pairs])), 3),
+        "steps/s",
+        ">= 0.95",
+        round(median_ratio(pairs), 3),
+        f"CropNet {gflop_fwd:.3f} GFLOP/img fwd, batch 16, 1 thread, fp32 channels_last; {gflops:.1f} GFLOP/s = "
+        f"{gflops / peak32:.2f} of fp32 torch.mm ({peak32:.0f} GFLOP/s), {gflops / peak16:.2f} of bf16 torch.mm "
+        f"({peak16:.0f} GFLOP/s); data wait {100 * float(np.median(waits)):.1f} %",
+        "bare loop, pre-made batches",
+    )
+
+
+if __name__ == "__main__":
+    main()
