@@ -318,7 +318,12 @@ def choose_and_calibrate(scene_ep, nn_ep, model_path, keypoints, val_dir, mc: in
     (t = mc, every in-frame keypoint: visible and occluded), all stored in the checkpoint."""
     import numpy as np
 
-    from nn_server.uncertainty.calibration import fit_scale, ideal_coverage, mahalanobis_sq
+    from nn_server.uncertainty.calibration import (
+        binned_scale,
+        fit_binned_scales,
+        ideal_coverage,
+        mahalanobis_sq,
+    )
 
     scores = {}
     for dec in DECODERS:
@@ -334,20 +339,27 @@ def choose_and_calibrate(scene_ep, nn_ep, model_path, keypoints, val_dir, mc: in
         + f"; {decoder} + refine: ADD {with_refine[1]:.3f} -> decoder {decoder}, refine {'on' if refine else 'off'}")  # fmt: skip
     rewrite_checkpoint(model_path, config={"decoder": decoder, "refine": bool(refine)})
     recs = run_predictions(scene_ep, nn_ep, model_path, keypoints, val_dir, mc, refine, decoder)
-    err, cov, vis = [], [], []
+    err, cov, vis, score = [], [], [], []
     for r in recs:
         uv = r["est"]["uv"]
         inf = (r["vis"] != 0) & np.isfinite(uv[:, 0])
         err.append(uv[inf] - r["uv_gt"][inf])
         cov.append(r["est"]["cov"][inf])
         vis.append(r["vis"][inf])
-    err, cov, vis = np.concatenate(err), np.concatenate(cov), np.concatenate(vis)
+        score.append(r["est"]["score"][inf])
+    err, cov, vis, score = (np.concatenate(x) for x in (err, cov, vis, score))
     d2 = mahalanobis_sq(err, cov) if len(err) else np.zeros(0)
-    if len(d2) == 0:
-        log("calibration: no keypoint found on the validation set (the localiser found nothing); scale 1")
-    k = fit_scale(d2) if len(d2) else 1.0
+    if len(d2) < 40:
+        log(f"calibration: {len(d2)} keypoints found on the validation set, too few to fit; scale 1")
+        bins = {"edges": [], "scales": [1.0], "global": 1.0}
+    else:
+        bins = fit_binned_scales(d2, score)
+    k = bins["global"]
+    per = binned_scale(score, bins) if len(d2) else np.ones(0)
+    d2 = d2 / np.maximum(per, 1e-12) * k  # so that "d2 <= k s^2" below reads the binned calibration
     cal = {
         "scales": {"softmax": k},
+        "softmax_bins": bins,
         "target_s": 1.0,
         "n_keypoints": int(len(d2)),
         "t": int(mc),
@@ -358,7 +370,10 @@ def choose_and_calibrate(scene_ep, nn_ep, model_path, keypoints, val_dir, mc: in
         "coverage_occluded": [float((d2[vis != 3] <= k * s * s).mean()) for s in (1.0, 2.0)] if (vis != 3).any() else None,
     }  # fmt: skip
     rewrite_checkpoint(model_path, calibration=cal)
-    log(f"calibration: softmax covariances x {k:.3g} on {len(d2)} validation keypoints")
+    log(
+        f"calibration: softmax covariances x {', '.join(f'{x:.3g}' for x in bins['scales'])} by score bin "
+        f"(edges {', '.join(f'{x:.3g}' for x in bins['edges'])}) on {len(d2)} validation keypoints"
+    )
     return {"decoder": decoder, "refine": bool(refine), "validation": {d: {"pck5": s[0], "add": s[1]} for d, s in scores.items()},
             "validation_refine": {"pck5": with_refine[0], "add": with_refine[1]}, "calibration": cal}  # fmt: skip
 

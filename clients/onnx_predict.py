@@ -123,7 +123,8 @@ def decode_centres(heat: np.ndarray, offset: np.ndarray, size: np.ndarray, k: in
     """The top-k peaks of one image's localiser outputs ([C, h, w], [2, h, w], [2, h, w], float32) as
     (score, u, v, w, h, class) in localiser input px: sigmoid scores, 3x3 max-pool NMS, cell centre 4 x + 1.5
     plus offset, size exp(size)."""
-    s = (1.0 / (1.0 + np.exp(-heat.astype(np.float32)))).astype(np.float32)
+    with np.errstate(over="ignore"):  # exp(-x) overflows to inf for x < -88: sigmoid 0, as torch gives
+        s = (1.0 / (1.0 + np.exp(-heat.astype(np.float32)))).astype(np.float32)
     c, h, w = s.shape
     padded = np.pad(s, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
     pooled = np.lib.stride_tricks.sliding_window_view(padded, (3, 3), axis=(1, 2)).max(axis=(-2, -1))

@@ -348,10 +348,11 @@ def handle_predict(args: dict, buffers: dict) -> tuple[dict, dict]:
             }
             for j in range(len(r["uv"]))
         ]
+        sc = np.asarray(r["cov_scale"], np.float64)
         res["covariance"] = {
             "method": "softmax",
-            "calibrated": bool(r["cov_scale"] != 1.0),
-            "scale": r["cov_scale"],
+            "calibrated": bool(np.any(sc != 1.0)),
+            "scale": sc.tolist() if sc.ndim else float(sc),
             "t": t,
             "seed": seed,
             "units": "px^2, image frame",

@@ -386,9 +386,14 @@ class TwoStage:
         uv = G.apply_affine(Ainv, r["uv"])
         D = Ainv[:, :2]
         cov = np.einsum("ij,kjl,ml->kim", D, r["cov"], D)
-        scale = 1.0
-        if calibrated and self.kp.calibration.get("scales", {}).get("softmax"):
-            scale = float(self.kp.calibration["scales"]["softmax"])
+        scale: float | np.ndarray = 1.0
+        cal = self.kp.calibration if calibrated else {}
+        if cal.get("softmax_bins"):
+            from .uncertainty.calibration import binned_scale
+
+            scale = binned_scale(r["score"], cal["softmax_bins"])
+        elif cal.get("scales", {}).get("softmax"):
+            scale = float(cal["scales"]["softmax"])
         t2 = time.perf_counter()
         return {
             "found": True,
@@ -397,7 +402,7 @@ class TwoStage:
             "box_source": source,
             "localizer_score": loc_score,
             "uv": uv,
-            "cov": cov * scale,
+            "cov": cov * np.reshape(scale, (-1, 1, 1)),
             "cov_scale": scale,
             "score": r["score"],
             "timing_ms": {"localizer": 1e3 * (t1 - t0), "keypoints": 1e3 * (t2 - t1)},

@@ -211,3 +211,23 @@ def calibrate_trainer(
         cal = fit_calibration(trainer.model, frames, trainer.heatmap, t, methods, seed, chunk, bf16)
         trainer.calibration = cal.to_dict()
     return cal
+
+
+def fit_binned_scales(d2: np.ndarray, score: np.ndarray, n_bins: int = 4, min_count: int = 20) -> dict:
+    """One covariance scale per bin of the keypoints' scores (bin edges at the score's quantiles), each fitted as
+    fit_scale does, so that coverage at s = 1 is ideal within every bin: {"edges": [n_bins - 1 inner edges],
+    "scales": [n_bins]}. A network's score (its peak probability mass) tells a sharp, visible keypoint from a
+    diffuse, occluded one, so one global scale is too wide for the first and too narrow for the second; a bin
+    with fewer than min_count keypoints takes the global scale."""
+    d2 = np.asarray(d2, np.float64)
+    score = np.asarray(score, np.float64)
+    k_all = fit_scale(d2)
+    edges = np.quantile(score, np.arange(1, n_bins) / n_bins) if len(score) else np.zeros(n_bins - 1)
+    bins = np.digitize(score, edges)
+    scales = [fit_scale(d2[bins == b]) if (bins == b).sum() >= min_count else k_all for b in range(n_bins)]
+    return {"edges": [float(e) for e in edges], "scales": [float(s) for s in scales], "global": k_all}
+
+
+def binned_scale(score: np.ndarray, bins: dict) -> np.ndarray:
+    """The per-keypoint covariance scale of fit_binned_scales' result for these scores."""
+    return np.asarray(bins["scales"], np.float64)[np.digitize(np.asarray(score, np.float64), bins["edges"])]
