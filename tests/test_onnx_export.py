@@ -179,11 +179,11 @@ def test_onnxruntime_logits_equal_fp32_torch_on_random_inputs_with_torchs_own_dr
     crop = rng.random((1, 3, 64, 64), dtype=np.float32)
     (feats,) = om.sessions["keypoints_prefix"].run(None, {"crop": crop})
     head = om.sessions["keypoints_head"]
-    det = deterministic_forward(m.kp.model, torch.from_numpy(crop)).heatmaps[:, 0].numpy()
+    det = deterministic_forward(m.kp.model, torch.from_numpy(crop), bf16=False).heatmaps[:, 0].numpy()
     ones = np.ones((1, *feats.shape[1:]), np.float32)
     assert np.abs(head.run(None, {"features": feats, "mask": ones})[0] - det).max() <= LOGIT_TOL
     p, t, seed = m.kp.model.dropout.p, 4, 3
-    mc = mc_forward(m.kp.model, torch.from_numpy(crop), t=t, seed=seed).heatmaps[:, 0].numpy()
+    mc = mc_forward(m.kp.model, torch.from_numpy(crop), t=t, seed=seed, bf16=False).heatmaps[:, 0].numpy()
     keep = [
         torch.bernoulli(torch.full(feats.shape, 1.0 - p), generator=pass_generator(seed, i)) for i in range(t)
     ]
@@ -191,6 +191,9 @@ def test_onnxruntime_logits_equal_fp32_torch_on_random_inputs_with_torchs_own_dr
     logits = head.run(None, {"features": feats, "mask": mask})[0]
     assert logits.shape == mc.shape == (t, 12, 32, 32)
     diff = np.abs(logits - mc).max()
+    print(f"random inputs: max |onnx - torch| localiser {max(np.abs(got[k] - ref[k].numpy()).max() for k in got):.2e}, "
+          f"keypoint logits t=1 {np.abs(head.run(None, {'features': feats, 'mask': ones})[0] - det).max():.2e}, "
+          f"t={t} with torch's masks {diff:.2e}")  # fmt: skip
     assert diff <= LOGIT_TOL, diff
     assert np.abs(mc[0] - mc[1]).max() > 100 * LOGIT_TOL  # the passes do differ: the masks matter
 
