@@ -8,7 +8,8 @@ imports torch) is needed:
 - the localiser's resize (augment.resize_affine + augment.warp) and decode (nets.centernet.decode_centres);
 - the crop rule (composite.crop_affine_for_box) and the inverse crop affine;
 - the per-pass decoders (two_stage.decode_softmax: dark, local, softargmax) and the mixture covariance
-  (uncertainty.covariance.softmax_mixture), times the calibration scale.
+  (uncertainty.covariance.softmax_mixture), times the calibration scale (global, or per score bin:
+  uncertainty.calibration.binned_scale).
 
 tests/test_onnx_export.py holds each copy to its original: the same crops byte for byte, and keypoints within
 1e-3 px of TwoStage.predict's. MC dropout draws its masks with numpy (seeded by `seed`), not with torch's
@@ -295,6 +296,16 @@ class OnnxTwoStage:
         if self.decoder not in DECODERS:
             raise OnnxModelError(f"{where}: field decoder.name is {self.decoder!r}, not one of {DECODERS}")
         self.cov_scale = float(_field(man, "covariance.calibration_scale", where, (int, float)))
+        self.cov_bins = _field(man, "covariance", where, dict).get("calibration_bins")
+        if self.cov_bins is not None:
+            edges = _field(man, "covariance.calibration_bins.edges", where, list)
+            scales = _field(man, "covariance.calibration_bins.scales", where, list)
+            if len(scales) != len(edges) + 1:
+                raise OnnxModelError(
+                    f"{where}: field covariance.calibration_bins has {len(scales)} scales for {len(edges)} edges "
+                    "(want one more scale than edges)"
+                )
+            self.cov_bins = {"edges": np.asarray(edges, np.float64), "scales": np.asarray(scales, np.float64)}
         self.keypoint_names = list(_field(man, "keypoints.names", where, list))
         self.keypoints_sha256 = str(_field(man, "keypoints.sha256", where, str))
         self.keypoints_xyz = np.asarray(_field(man, "keypoints.xyz_m", where, list), np.float64).reshape(
@@ -484,7 +495,7 @@ class OnnxTwoStage:
         uv = apply_affine(Ainv, r["uv"])
         D = Ainv[:, :2]
         cov = np.einsum("ij,kjl,ml->kim", D, r["cov"], D)
-        scale = self.cov_scale if calibrated and self.cov_scale else 1.0
+        scale = self.calibration_scale(r["score"]) if calibrated else 1.0
         t2 = time.perf_counter()
         return {
             "found": True,
@@ -493,11 +504,18 @@ class OnnxTwoStage:
             "box_source": source,
             "localizer_score": loc_score,
             "uv": uv,
-            "cov": cov * scale,
+            "cov": cov * np.reshape(scale, (-1, 1, 1)),
             "cov_scale": scale,
             "score": r["score"],
             "timing_ms": {"localizer": 1e3 * (t1 - t0), "keypoints": 1e3 * (t2 - t1)},
         }
+
+    def calibration_scale(self, score: np.ndarray) -> float | np.ndarray:
+        """The covariance scale TwoStage.predict applies: per keypoint by its score's bin when the export has
+        calibration_bins (uncertainty.calibration.binned_scale), else the global calibration_scale."""
+        if self.cov_bins is not None:
+            return self.cov_bins["scales"][np.digitize(np.asarray(score, np.float64), self.cov_bins["edges"])]
+        return self.cov_scale if self.cov_scale else 1.0
 
     def info(self) -> dict:
         """The `load` reply's model info fields a Predictor reads (kind, geometry, keypoints)."""
@@ -599,10 +617,11 @@ class OnnxPredictor(Predictor):
                 }
                 for j in range(len(r["uv"]))
             ]
+            sc = np.asarray(r["cov_scale"], np.float64)
             res["covariance"] = {
                 "method": "softmax",
-                "calibrated": bool(r["cov_scale"] != 1.0),
-                "scale": r["cov_scale"],
+                "calibrated": bool(np.any(sc != 1.0)),
+                "scale": sc.tolist() if sc.ndim else float(sc),
                 "t": t,
                 "seed": self.seed,
                 "units": "px^2, image frame",

@@ -147,9 +147,19 @@ def _sha256(path: Path) -> str:
 
 
 def calibration_scale(model: TwoStage) -> float:
-    """The covariance scale TwoStage.predict applies (calibrated=True): calibration["scales"]["softmax"], else 1."""
+    """The global covariance scale TwoStage.predict applies (calibrated=True) when the checkpoint has no
+    per-score bins: calibration["scales"]["softmax"], else 1."""
     s = (model.kp.calibration.get("scales") or {}).get("softmax")
     return float(s) if s else 1.0
+
+
+def calibration_bins(model: TwoStage) -> dict | None:
+    """The per-score-bin scales (uncertainty.calibration.fit_binned_scales: {"edges", "scales"}) that
+    TwoStage.predict applies instead of the global scale when the checkpoint has them; None when absent."""
+    b = model.kp.calibration.get("softmax_bins")
+    if not b:
+        return None
+    return {"edges": [float(e) for e in b["edges"]], "scales": [float(v) for v in b["scales"]]}
 
 
 def manifest(model: TwoStage, opset: int, feature_channels: int, source: str | None) -> dict:
@@ -265,8 +275,10 @@ def manifest(model: TwoStage, opset: int, feature_channels: int, source: str | N
             "Sigma = mean_i S_i + mean_i (mu_i - mu)(mu_i - mu)^T, mu = mean_i mu_i; "
             "cov_crop = stride^2 Sigma + (stride^2 / 12) I (crop px^2); cov_img = D cov_crop D^T",
             "calibration_scale": calibration_scale(model),
-            "calibrated": calibration_scale(model) != 1.0,
-            "apply": "cov_img * calibration_scale",
+            "calibration_bins": calibration_bins(model),
+            "calibrated": calibration_bins(model) is not None or calibration_scale(model) != 1.0,
+            "apply": "cov_img * s per keypoint: with calibration_bins, s = scales[j], j = the number of edges "
+            "<= the keypoint's score (numpy.digitize); else s = calibration_scale",
         },
         "keypoints": {
             "sha256": model.keypoints_sha256,

@@ -47,6 +47,7 @@ E2E_UV_TOL_PX = 2e-2
 POSE_R_TOL = 1e-4
 POSE_T_TOL_M = 1e-4
 CALIBRATION_SCALE = 2.5
+BIN_SCALES = [4.0, 3.0, 2.0, 1.5]
 TWO_STAGE_PNP = {"method": "epnp_iterative", "ransac": True, "ransac_px": 5.0, "refine": "lm"}
 
 
@@ -124,7 +125,11 @@ def fitted(tmp_path_factory):
     geometry = ObjectGeometry(float(lm.mesh.scale), [0.0, 0.0, 0.0], float(lm.mesh.scale) / 2, hull.tolist())
     m = TwoStage(TwoStageConfig.from_dict(TINY), ks.names, ks.sha256, ks.xyz, geometry)
     _fit(m, frames)
-    m.kp.calibration = {"scales": {"softmax": CALIBRATION_SCALE}}
+    # per-score-bin scales (what the demo fits), edges at the quartiles of one render's scores so that the
+    # keypoints fall in different bins; the global scale is what applies without bins
+    q = np.quantile(m.predict(frames[0].image, t=1)["score"], [0.25, 0.5, 0.75]).tolist()
+    m.kp.calibration = {"scales": {"softmax": CALIBRATION_SCALE},
+                        "softmax_bins": {"edges": q, "scales": BIN_SCALES, "global": CALIBRATION_SCALE}}  # fmt: skip
     m.save(tmp / "model.pt")
     assert main(["export", "--model", str(tmp / "model.pt"), "--out", str(tmp / "onnx")]) == 0
     return SimpleNamespace(tmp=tmp, model=m, keypoints=ks, kp_path=kp_path, frames=frames, K=K,
@@ -160,6 +165,8 @@ def test_export_writes_three_graphs_and_a_manifest_with_the_models_rules(fitted)
     assert man["dropout"]["p"] == m.kp.model.dropout.p
     assert man["decoder"]["name"] == m.config.decoder
     assert man["covariance"]["calibration_scale"] == CALIBRATION_SCALE
+    bins = m.kp.calibration["softmax_bins"]
+    assert man["covariance"]["calibration_bins"] == {"edges": bins["edges"], "scales": BIN_SCALES}
     assert max(man["check"]["max_abs_diff"].values()) <= LOGIT_TOL
 
 
@@ -339,8 +346,9 @@ def test_predict_runtime_onnx_imports_no_torch_and_matches_the_torch_estimator(f
         assert uv_diff <= UV_TOL_PX and e2e_diff <= E2E_UV_TOL_PX
         assert cov_rel <= COV_REL_TOL  # relative: the fitted maps are wide (traces of 10^2-10^3 px^2)
         np.testing.assert_allclose(score, ref["score"], rtol=0, atol=1e-4)
-        assert res["covariance"] == {"method": "softmax", "calibrated": True, "scale": CALIBRATION_SCALE,
+        assert res["covariance"] == {"method": "softmax", "calibrated": True, "scale": ref["cov_scale"].tolist(),
                                      "t": 1, "seed": 0, "units": "px^2, image frame"}  # fmt: skip
+        assert len(set(ref["cov_scale"].tolist())) >= 2  # the keypoints fall in different bins
         p = res["pose"]
         assert p["method"] == "ransac+epnp_iterative+lm" and p["success"] and pose.success
         # the same PnP: the two-stage solve_pnp on the result's own keypoints gives its pose exactly
@@ -401,7 +409,9 @@ def test_mc_passes_and_not_found(fitted, tmp_path):
     assert r20["covariance"]["t"] == 20 and r20["pose"]["success"]
     uv, cov, _ = _arrays(r20)
     ref = fitted.model.predict(img, box=np.array(r20["box"]), t=20, seed=0)
-    ratio = np.trace(cov, axis1=1, axis2=2) / np.trace(ref["cov"], axis1=1, axis2=2)
+    # uncalibrated: the two draws' scores may fall in different calibration bins
+    own = np.trace(cov, axis1=1, axis2=2) / np.asarray(r20["covariance"]["scale"])
+    ratio = own / (np.trace(ref["cov"], axis1=1, axis2=2) / ref["cov_scale"])
     assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
     assert np.abs(uv - ref["uv"]).max() < 5.0
     assert np.abs(uv - ref["uv"]).max() > 1e-2  # numpy's masks are not torch's: a different draw
@@ -426,6 +436,30 @@ def test_mc_passes_and_not_found(fitted, tmp_path):
     assert rc == 2 and not ref["found"]
     assert res["found"] is False and res["reason"] == ref["reason"] and res["keypoints"] == []
     assert res["pose"]["success"] is False and res["pose"]["notes"] == [ref["reason"]]
+
+
+def test_without_score_bins_the_global_calibration_scale_applies(fitted, tmp_path):
+    """An export whose checkpoint had only the global scale (calibration_bins null): covariances times
+    calibration_scale, as TwoStage.predict computes them with that calibration."""
+    import shutil
+
+    from clients.onnx_predict import OnnxTwoStage
+
+    d = tmp_path / "global"
+    shutil.copytree(fitted.onnx, d)
+    man = json.loads((d / "keyloc_onnx.json").read_text())
+    man["covariance"]["calibration_bins"] = None
+    (d / "keyloc_onnx.json").write_text(json.dumps(man))
+    m, f = fitted.model, fitted.frames[1]
+    saved = m.kp.calibration
+    m.kp.calibration = {"scales": {"softmax": CALIBRATION_SCALE}}
+    try:
+        ref = m.predict(f.image, box=f.box, t=1)
+    finally:
+        m.kp.calibration = saved
+    got = OnnxTwoStage.load(d, threads=1).predict(f.image, box=f.box, t=1)
+    assert got["cov_scale"] == ref["cov_scale"] == CALIBRATION_SCALE
+    np.testing.assert_allclose(got["cov"], ref["cov"], rtol=1e-3)
 
 
 # ------------------------------------------------------------------------------------------------- bad input
