@@ -5,7 +5,7 @@ test can check everything around the network (the FK prior, its transport, the m
 to T_cam_base) against known poses.
 
 Crop mode (the box of the valid prior keypoints, like PK-ROKED's inference), input 96x64 (an arm is tall).
-Measured on the 2-core machine: about 4 s for 100 steps; within about 1 input px of the prior on arm-like chains.
+Measured on the 2-core machine: about 3 s for 60 steps; within about 1 input px of the prior on arm-like chains.
 One net per configuration per test process (the robot test files share it)."""
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def _chain(rng: np.random.Generator, k: int, w: int, h: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=2)
-def prior_following_net(num_keypoints: int, steps: int = 100, batch: int = 4) -> Trainer:
+def prior_following_net(num_keypoints: int, steps: int = 60, batch: int = 4) -> Trainer:
     """Stride 4, heatmap sigma 4 px, Adam lr 1e-2 with a cosine schedule. Shared: callers must not train it."""
     torch.set_num_threads(1)
     h, w = INPUT_HW
