@@ -56,7 +56,8 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--refine",
         action="store_true",
-        help="two-stage models: crop again at the box of the first pose and solve again",
+        default=None,
+        help="two-stage models: crop again at the box of the first pose and solve again (default: the model's)",
     )
     p.add_argument(
         "--mc",
@@ -222,14 +223,15 @@ def run(args) -> int:
                             label = Path(model_path).stem
                             if len(args.cov_method) > 1 or cov_method:
                                 label += f"/{cov_method or 'default'}"
-                            label += f"/{spec}" + ("+refine" if args.refine and predictor.two_stage else "")
+                            refine = bool(predictor.config.refine and predictor.two_stage)
+                            label += f"/{spec}" + ("+refine" if refine else "")
                             run_cfg = {
                                 "model": str(model_path),
                                 "cov_method": cov_method,
                                 "pnp": str(spec),
                                 "mc": args.mc,
                                 "min_score": min_score,
-                                "refine": bool(args.refine and predictor.two_stage),
+                                "refine": refine,
                             }
                             group.append(Run(label, run_cfg))
                         runs += group

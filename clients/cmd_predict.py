@@ -29,9 +29,8 @@ import time
 from pathlib import Path
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-# The defaults of --pnp, --ransac-px and --min-score; with --runtime onnx, left at these values they give way to
-# the two-stage estimator's own (pipeline.TWO_STAGE_PNP at 5 px, min score 0).
-PNP_DEFAULT, RANSAC_PX_DEFAULT, MIN_SCORE_DEFAULT = "epnp_iterative", 8.0, 0.1
+# --pnp, --ransac-px and --min-score default to the model's own (None here): a two-stage model's is
+# pipeline.TWO_STAGE_PNP at 5 px with min score 0, a single network's epnp_iterative at 8 px with min score 0.1.
 
 
 def add_parser(subparsers) -> None:
@@ -67,16 +66,28 @@ def add_parser(subparsers) -> None:
         help="MC-dropout passes t (1 = deterministic; default 20, 1 for resnet_reg)",
     )
     p.add_argument(
-        "--pnp", default=PNP_DEFAULT, help="[ransac+]METHOD[+lm|+weighted] (default epnp_iterative)"
+        "--pnp",
+        default=None,
+        help="[ransac+]METHOD[+lm|+weighted] (default: the model's: ransac+epnp_iterative+lm for two-stage "
+        "models, epnp_iterative for a single network)",
     )
     p.add_argument(
-        "--ransac-px", type=float, default=RANSAC_PX_DEFAULT, help="RANSAC inlier threshold in px (default 8)"
+        "--ransac-px",
+        type=float,
+        default=None,
+        help="RANSAC inlier threshold in px (default 5 two-stage, else 8)",
     )
     p.add_argument(
         "--min-score",
         type=float,
-        default=MIN_SCORE_DEFAULT,
-        help="drop keypoints scoring below this (default 0.1)",
+        default=None,
+        help="drop keypoints scoring below this (default 0 two-stage: RANSAC decides; else 0.1)",
+    )
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        default=None,
+        help="two-stage models: crop again at the box of the first pose and solve again (default: the model's)",
     )
     p.add_argument(
         "--cov-method", default=None, help="NN covariance method (moments, moments_paper, explicit, ...)"
@@ -204,11 +215,6 @@ def _predictor(args, keypoints, config):
     if args.runtime == "onnx":
         from .onnx_predict import OnnxPredictor
 
-        if args.pnp == PNP_DEFAULT and args.ransac_px == RANSAC_PX_DEFAULT:
-            config.pnp = None  # OnnxPredictor's default: ransac+epnp_iterative+lm at 5 px
-        if args.min_score == MIN_SCORE_DEFAULT:
-            config.min_score = None  # its default: 0 (RANSAC decides)
-
         with OnnxPredictor(args.model, keypoints, config) as predictor:
             yield predictor
         return
@@ -235,7 +241,11 @@ def run(args) -> int:
     bop_scene = image_path.is_dir() and (image_path / "scene_camera.json").exists()
     robot = None
     try:
-        spec = PnPSpec.parse(args.pnp, args.ransac_px)
+        spec = None
+        if args.pnp is not None or args.ransac_px is not None:
+            spec = PnPSpec.parse(
+                args.pnp or "epnp_iterative", args.ransac_px if args.ransac_px is not None else 8.0
+            )
         if not _is_robot_keypoint_set(args.keypoints):
             keypoints = load_keypoint_set(args.keypoints)
         if bop_scene:
@@ -289,6 +299,7 @@ def run(args) -> int:
         min_score=args.min_score,
         cov_method=args.cov_method,
         encoding=args.image_encoding,
+        refine=args.refine,
     )
     mesh = load_mesh_for_overlay(keypoints) if args.overlay and robot is None else None
     status = 0

@@ -126,14 +126,10 @@ def box_from_centre_size(u: float, v: float, w: float, h: float) -> np.ndarray:
 
 
 def box_from_pose(hull_m: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray | None:
-    """The amodal box of the object at pose (R, t): the box of its convex hull's projected vertices (the
-    silhouette's extremes lie at hull vertices); None when a vertex is behind the camera."""
-    X = np.asarray(hull_m, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
-    if not np.all(X[:, 2] > 1e-6):
-        return None
-    uv = X @ np.asarray(K, np.float64).T
-    uv = uv[:, :2] / uv[:, 2:3]
-    return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+    """scene_server.convert.crop.box_from_hull (kept under this name for callers of this module)."""
+    from scene_server.convert.crop import box_from_hull
+
+    return box_from_hull(hull_m, K, R, t)
 
 
 # ------------------------------------------------------------------------------------------------- decoding
@@ -470,7 +466,7 @@ class StageLoop:
     """
 
     def __init__(self, name: str, trainer: Trainer, make_batch, budget_s: float, elapsed_s: float = 0.0,
-                 queue_size: int = 3, on_step=None) -> None:  # fmt: skip
+                 queue_size: int = 3, on_step=None, max_steps: int | None = None) -> None:  # fmt: skip
         import queue
 
         self.name = name
@@ -487,10 +483,21 @@ class StageLoop:
         self.history: list[tuple[int, float, float, float]] = []  # (step, seconds, loss, lr)
         self.error: str | None = None
         self.on_step = on_step
+        self.max_steps = (
+            max_steps  # a step budget instead of (or before) the time budget: tests, reproducible runs
+        )
         self._threads: list[threading.Thread] = []
 
     def done(self) -> bool:
+        if self.max_steps is not None and self.steps >= self.max_steps:
+            return True
         return self.elapsed_s >= self.budget_s or self.stop_event.is_set()
+
+    def progress(self) -> float:
+        p = self.elapsed_s / max(self.budget_s, 1e-9)
+        if self.max_steps is not None:
+            p = max(p, self.steps / max(self.max_steps, 1))
+        return min(1.0, p)
 
     def _produce(self) -> None:
         import queue
@@ -533,7 +540,7 @@ class StageLoop:
             if self.steps:
                 self.data_wait_s += t1 - t0
             try:
-                self.trainer.progress = min(1.0, self.elapsed_s / max(self.budget_s, 1e-9))
+                self.trainer.progress = self.progress()
                 r = self.trainer.step(batch)
             except Exception as e:
                 self.error = f"{self.name} step: {type(e).__name__}: {e}"
@@ -575,7 +582,7 @@ class StageLoop:
             "steps_this_session": self.steps,
             "elapsed_s": self.elapsed_s,
             "budget_s": self.budget_s,
-            "progress": min(1.0, self.elapsed_s / max(self.budget_s, 1e-9)),
+            "progress": self.progress(),
             "loss": self.trainer.last_loss if math.isfinite(self.trainer.last_loss) else None,
             "loss_ema": self.loss_ema,
             "lr": self.history[-1][3] if self.history else None,

@@ -84,3 +84,15 @@ def centre_distance_ratio(box: np.ndarray, ref: np.ndarray) -> float:
     box, ref = np.asarray(box, np.float64), np.asarray(ref, np.float64)
     d = np.hypot(0.5 * (box[0] + box[2] - ref[0] - ref[2]), 0.5 * (box[1] + box[3] - ref[1] - ref[3]))
     return float(d / (0.5 * np.hypot(ref[2] - ref[0], ref[3] - ref[1])))
+
+
+def box_from_hull(hull_m: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray | None:
+    """The amodal box (x_min, y_min, x_max, y_max) of an object at pose (R, t): the box of its convex hull's
+    projected vertices (a silhouette's extremes in u and v lie at hull vertices, since u and v are
+    linear-fractional in the point); None when a vertex is behind the camera. The two-stage refine pass crops here."""
+    X = np.asarray(hull_m, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)
+    if not np.all(X[:, 2] > 1e-6):
+        return None
+    uv = X @ np.asarray(K, np.float64).T
+    uv = uv[:, :2] / uv[:, 2:3]
+    return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])

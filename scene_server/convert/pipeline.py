@@ -154,7 +154,9 @@ class PredictConfig:
     min_score: float | None = (
         None  # None: 0 for two-stage models (RANSAC decides), DEFAULT_MIN_SCORE otherwise
     )
-    refine: bool = False  # two-stage: crop again at the box of the first pose and solve again
+    refine: bool | None = (
+        None  # two-stage: crop again at the box of the first pose (None: the model's choice)
+    )
     cov_method: str | None = None  # NN covariance method; None = the NN service's default
     # How the image travels to the NN service. "raw" (default): 0.9 MB for 640x480 on loopback, measured ~65 ms
     # cheaper per call here than "png" (lossless, smaller; for remote links). See bench/predict.py.
@@ -188,6 +190,8 @@ class Predictor:
             )
         if self.config.min_score is None:
             self.config.min_score = TWO_STAGE_MIN_SCORE if self.two_stage else DEFAULT_MIN_SCORE
+        if self.config.refine is None:
+            self.config.refine = bool(self.two_stage and (info.get("config") or {}).get("refine"))
 
     def close(self) -> None:
         self.scene.close()
@@ -288,9 +292,9 @@ class Predictor:
         uv, cov, score, used, pose = self._keypoints_and_pose(nn, camera.K, size)
         refined = False
         if self.config.refine and self.two_stage and pose.get("success"):
-            from nn_server.two_stage import box_from_pose
+            from .crop import box_from_hull
 
-            box = box_from_pose(self.hull, camera.K, np.asarray(pose["R"]), np.asarray(pose["t"]))
+            box = box_from_hull(self.hull, camera.K, np.asarray(pose["R"]), np.asarray(pose["t"]))
             if box is not None:
                 nn2 = self.nn_predict(image, prior_uv, prior_valid, box=box)
                 if nn2.get("found") is not False:
@@ -360,9 +364,9 @@ class Predictor:
             }
         uv, cov, score, used, pose = self._keypoints_and_pose(nn, K, image_size, spec)
         if self.config.refine and self.two_stage and pose.get("success"):
-            from nn_server.two_stage import box_from_pose
+            from .crop import box_from_hull
 
-            box = box_from_pose(self.hull, K, np.asarray(pose["R"]), np.asarray(pose["t"]))
+            box = box_from_hull(self.hull, K, np.asarray(pose["R"]), np.asarray(pose["t"]))
             if box is not None:
                 nn2 = self.nn_predict(image, box=box)
                 if nn2.get("found") is not False:

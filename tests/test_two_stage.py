@@ -1,0 +1,182 @@
+"""The two-stage estimator (nn_server/two_stage.py): the crop rule maps back exactly, a checkpoint rebuilds both
+stages, a frame without the object gets the documented "not found" reply over the socket, and a tiny model
+trained for a minute on pool views beats learning-free predictors on held-out renders."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scene_server.assets import default_object_path
+
+TINY = {
+    "crop_size": 64,
+    "localizer_hw": [60, 80],
+    "keypoint_model": {"name": "cropnet", "stem": 16, "widths": [16, 32, 48], "decoder": 24},
+    "localizer_model": {"name": "centernet", "stem": 8, "widths": [12, 24, 32], "decoder": 16},
+}
+
+
+@pytest.fixture(scope="module")
+def obj(tmp_path_factory):
+    import json
+
+    from clients.stream import object_geometry
+    from scene_server.mesh import load_mesh
+    from tests._control_common import write_keypoints
+
+    tmp = tmp_path_factory.mktemp("two_stage")
+    lm = load_mesh(default_object_path(), "m")
+    kp_path = write_keypoints(tmp / "kp.json", lm, lm.mesh.vertices[::16])
+    return tmp, lm, kp_path, json.loads(kp_path.read_text()), object_geometry(lm)
+
+
+def _model(obj, cfg=None):
+    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
+
+    _, lm, _, kp_json, geo = obj
+    names = [k["name"] for k in kp_json["keypoints"]]
+    xyz = np.array([k["xyz"] for k in kp_json["keypoints"]])
+    return TwoStage(
+        TwoStageConfig.from_dict(cfg or TINY), names, kp_json["sha256"], xyz, ObjectGeometry(**geo)
+    )
+
+
+def test_the_crop_rule_maps_image_to_crop_and_back_exactly():
+    from nn_server import augment as G
+    from nn_server.composite import crop_affine_for_box, crop_side
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        x0, y0 = rng.uniform(-50, 600, size=2)
+        box = np.array([x0, y0, x0 + rng.uniform(5, 300), y0 + rng.uniform(5, 300)])
+        A = crop_affine_for_box(box, (128, 128), 1.25, rng, (0.85, 1.15), 0.1)
+        uv = rng.uniform(-100, 700, size=(50, 2))
+        back = G.apply_affine(G.invert(A), G.apply_affine(A, uv))
+        assert np.abs(back - uv).max() < 1e-9
+    # without jitter: the box centre goes to the crop centre, the crop side covers 1.25 x the larger box side
+    box = np.array([100.0, 50.0, 199.0, 109.0])  # pixel extents 100 x 60
+    A = crop_affine_for_box(box, (128, 128), 1.25)
+    assert np.allclose(G.apply_affine(A, [[149.5, 79.5]]), [[63.5, 63.5]], atol=1e-12)
+    assert crop_side(box, 1.25) == 125.0 and np.isclose(A[0, 0], 128 / 125.0)
+    # the crop's pixel edges: image x = 149.5 -+ 62.5 lands on -0.5 and 127.5
+    assert np.allclose(G.apply_affine(A, [[87.0, 79.5], [212.0, 79.5]])[:, 0], [-0.5, 127.5], atol=1e-12)
+
+
+def test_a_checkpoint_rebuilds_both_stages_bit_for_bit(obj):
+    import torch
+
+    from nn_server.two_stage import TwoStage
+
+    tmp = obj[0]
+    m = _model(obj)
+    m.kp.calibration = {"scales": {"softmax": 0.5}}
+    m.elapsed_s = {"keypoints": 12.5, "localizer": 11.0}
+    path = m.save(tmp / "ts.pt")
+    m2 = TwoStage.from_checkpoint(path)
+    for a, b in ((m.kp.model, m2.kp.model), (m.loc.model, m2.loc.model)):
+        sa, sb = a.state_dict(), b.state_dict()
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert m2.config == m.config and m2.keypoint_names == m.keypoint_names
+    assert m2.keypoints_sha256 == m.keypoints_sha256 and np.array_equal(m2.keypoints_xyz, m.keypoints_xyz)
+    assert m2.kp.calibration == {"scales": {"softmax": 0.5}} and m2.elapsed_s == m.elapsed_s
+    img = np.random.default_rng(1).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    box = np.array([40.0, 30.0, 90.0, 80.0])
+    r1, r2 = m.predict(img, box, t=4, seed=3), m2.predict(img, box, t=4, seed=3)
+    assert np.array_equal(r1["uv"], r2["uv"]) and np.array_equal(r1["cov"], r2["cov"])
+
+
+def test_an_image_without_the_object_gets_the_not_found_reply_over_the_socket(obj, service_factory):
+    from protocol.client import Client
+
+    tmp = obj[0]
+    m = _model(obj)
+    path = m.save(tmp / "untrained.pt")
+    nn = service_factory("nn_server")
+    with Client(nn.endpoint) as c:
+        c.call("load", {"path": str(path)})
+        grey = np.full((120, 160, 3), 128, np.uint8)
+        res, _ = c.call("predict", {"t": 1}, {"image": grey})
+        # an untrained localiser starts at CenterNet's prior sigmoid(-2.19) = 0.10, under min_score 0.3
+        assert res["found"] is False and res["keypoints"] == [] and res["box"] is None
+        assert "below 0.3" in res["reason"] and res["localizer_score"] < 0.3
+        res, _ = c.call("predict", {"t": 2, "box": [40, 30, 90, 80]}, {"image": grey})
+        assert (
+            res["found"] is True
+            and res["box_source"] == "caller"
+            and len(res["keypoints"]) == len(obj[3]["keypoints"])
+        )
+
+
+@pytest.fixture(scope="module")
+def trained(obj, tmp_path_factory):
+    """A tiny model trained for a fixed number of steps (not seconds: the machine may be shared) on a 320-view
+    pool at 160x120, and 20 held-out frames with occluders."""
+    from nn_server import composite as CP
+    from nn_server.two_stage import StageLoop
+    from scene_server.control.groundtruth import render_frame
+    from scene_server.control.pool import ViewRenderer
+    from scene_server.control.randomize import RandomizationConfig, for_mesh, sample_frame
+    from scene_server.render import Renderer
+
+    _, lm, _, kp_json, _ = obj
+    xyz = np.array([k["xyz"] for k in kp_json["keypoints"]])
+    cfg = for_mesh(RandomizationConfig(width=160, height=120, fx=160.0, fy=160.0, cx=79.5, cy=59.5,
+                                       distance_range_m=(0.25, 0.35), rotation_mode="upright"), lm.mesh)  # fmt: skip
+    vr = ViewRenderer(lm.mesh, xyz, cfg, 0)
+    views = [vr.view(i) for i in range(320)]
+    vr.close()
+    import dataclasses
+
+    held_cfg = dataclasses.replace(cfg, occluder_probability=0.6)
+    with Renderer(160, 120) as r:
+        held = [render_frame(r, sample_frame(held_cfg, 1000, i), lm.mesh, xyz) for i in range(20)]
+    m = _model(obj, {**TINY, "localizer_hw": [48, 64], "crop_size": 48})
+    bd = [CP.Backdrops(None, seed=s, bank_size=32) for s in (0, 1)]
+
+    def kp_batch(rng):
+        return m.keypoint_batch([views[i] for i in rng.integers(0, len(views), 16)], rng, bd[0])
+
+    def loc_batch(rng):
+        return m.localizer_batch([views[i] for i in rng.integers(0, len(views), 16)], rng, bd[1])
+
+    loops = [
+        StageLoop("keypoints", m.kp, kp_batch, 1e9, max_steps=600),
+        StageLoop("localizer", m.loc, loc_batch, 1e9, max_steps=500),
+    ]
+    for lp in loops:
+        lp.start()
+    for lp in loops:
+        lp.join()
+    return m, views, held, loops
+
+
+def test_a_tiny_two_stage_model_beats_learning_free_predictors_on_held_out_renders(trained):
+    m, views, held, loops = trained
+    assert all(lp.status()["error"] is None for lp in loops)
+    mean_uv = np.mean([v.uv for v in views], axis=0)  # the constant predictor: the training views' mean
+    e_model, e_const, e_shuf, found, inside = [], [], [], 0, 0
+    for i, f in enumerate(held):
+        inst = f.instances[0]
+        r = m.predict(f.rgb, t=1)
+        inf = inst.vis != 0
+        b = inst.bbox_obj
+        if r["found"]:
+            found += 1
+            cu, cv = (r["box"][0] + r["box"][2]) / 2, (r["box"][1] + r["box"][3]) / 2
+            inside += int(b[0] <= cu <= b[0] + b[2] and b[1] <= cv <= b[1] + b[3])
+            e_model.append(np.linalg.norm(r["uv"] - inst.uv, axis=1)[inf])
+        else:
+            e_model.append(np.full(int(inf.sum()), np.inf))
+        e_const.append(np.linalg.norm(mean_uv - inst.uv, axis=1)[inf])
+        other = held[(i + 1) % len(held)].instances[0].uv  # a frame's keypoints given another frame's truth
+        e_shuf.append(np.linalg.norm(other - inst.uv, axis=1)[inf])
+    e_model, e_const, e_shuf = map(np.concatenate, (e_model, e_const, e_shuf))
+    pck = {
+        k: float((e <= 5.0).mean())
+        for k, e in (("model", e_model), ("constant", e_const), ("shuffled", e_shuf))
+    }
+    print(f"PCK@5 (160x120 images): {pck}; localiser found {found}/20, centre inside {inside}")
+    assert found >= 16 and inside >= 14  # the localiser finds the object
+    assert pck["model"] >= 0.25  # a learning-free predictor reaches about 0.03 here
+    assert pck["model"] >= 4 * max(pck["constant"], pck["shuffled"], 0.02)
