@@ -44,7 +44,6 @@ NETS = {
     },
 }
 GOALS = {"pck5_visible": 0.95, "add_0.1d": 0.9, "minutes_total": 10.0}
-DECODERS = ("dark", "local")
 
 
 def add_parser(subparsers) -> None:
@@ -262,120 +261,23 @@ def rewrite_checkpoint(model_path: Path, calibration: dict | None = None, config
     C.save_checkpoint(model_path, ck)
 
 
-def run_predictions(scene_ep, nn_ep, model_path, keypoints, dataset_dir, mc: int, refine: bool, decoder: str):
-    """(per-frame records) of the full pipeline over a dataset: GT and predictions as arrays."""
-    import numpy as np
-
-    from scene_server.control.bop_reader import Dataset
+def validate(scene_ep, nn_ep, model_path, keypoints, val_dir, mc: int, lm, log) -> dict:
+    """Decoder, refine pass and covariance calibration chosen on the validation set through the services
+    (clients/two_stage_settings.py), then stored in the checkpoint."""
     from scene_server.convert.pipeline import PredictConfig, Predictor
 
-    ds = Dataset(dataset_dir, "test")
-    out = []
-    with Predictor(scene_ep, nn_ep, model_path, keypoints, PredictConfig(mc=mc, refine=refine)) as pr:
-        pr.nn_args = {"decoder": decoder}
-        for s, i in ds.frames():
-            fr = ds.frame(s, i)
-            img = ds.load_rgb(fr)
-            est = pr.estimate(img, fr.K, (img.shape[1], img.shape[0]))
-            inst = fr.instances[0]
-            out.append(
-                {
-                    "frame": fr,
-                    "inst": inst,
-                    "est": est,
-                    "uv_gt": np.asarray(inst.uv),
-                    "vis": np.asarray(inst.vis),
-                }
-            )
-    return out
+    from .two_stage_settings import choose_and_calibrate, dataset_records
 
+    def predict(decoder: str, refine: bool, t: int) -> list[dict]:
+        with Predictor(scene_ep, nn_ep, model_path, keypoints, PredictConfig(mc=t, refine=refine)) as pr:
+            pr.nn_args = {"decoder": decoder}
+            return dataset_records(val_dir, pr.estimate)
 
-def _pck5_add(records, lm) -> tuple[float, float]:
-    import numpy as np
-
-    from scene_server.convert.pose_error import add
-
-    e, ok = [], []
-    for r in records:
-        vis = r["vis"] == 3
-        e.append(
-            np.where(
-                np.isfinite(r["est"]["uv"][:, 0]), np.linalg.norm(r["est"]["uv"] - r["uv_gt"], axis=1), np.inf
-            )[vis]
-        )
-        p = r["est"]["pose"]
-        ok.append(
-            bool(p.get("success"))
-            and add(np.asarray(p["R"]), np.asarray(p["t"]), r["inst"].R, r["inst"].t, lm.mesh.vertices)
-            < 0.1 * lm.diameter
-        )
-    e = np.concatenate(e)
-    return float((e <= 5).mean()), float(np.mean(ok))
-
-
-def choose_and_calibrate(scene_ep, nn_ep, model_path, keypoints, val_dir, mc: int, lm, log) -> dict:
-    """Decoder and refine pass chosen on the validation set (t = 1), then the covariance scale fitted there
-    (t = mc, every in-frame keypoint: visible and occluded), all stored in the checkpoint."""
-    import numpy as np
-
-    from nn_server.uncertainty.calibration import (
-        binned_scale,
-        fit_binned_scales,
-        ideal_coverage,
-        mahalanobis_sq,
+    chosen = choose_and_calibrate(predict, mc, lm.mesh.vertices, lm.diameter, log)
+    rewrite_checkpoint(
+        model_path, chosen["calibration"], {"decoder": chosen["decoder"], "refine": chosen["refine"]}
     )
-
-    scores = {}
-    for dec in DECODERS:
-        scores[dec] = _pck5_add(
-            run_predictions(scene_ep, nn_ep, model_path, keypoints, val_dir, 1, False, dec), lm
-        )
-    decoder = max(DECODERS, key=lambda d: scores[d][0])
-    with_refine = _pck5_add(
-        run_predictions(scene_ep, nn_ep, model_path, keypoints, val_dir, 1, True, decoder), lm
-    )
-    refine = with_refine[1] > scores[decoder][1]
-    log("validation (t = 1): " + ", ".join(f"{d}: PCK@5 {s[0]:.3f} ADD {s[1]:.3f}" for d, s in scores.items())
-        + f"; {decoder} + refine: ADD {with_refine[1]:.3f} -> decoder {decoder}, refine {'on' if refine else 'off'}")  # fmt: skip
-    rewrite_checkpoint(model_path, config={"decoder": decoder, "refine": bool(refine)})
-    recs = run_predictions(scene_ep, nn_ep, model_path, keypoints, val_dir, mc, refine, decoder)
-    err, cov, vis, score = [], [], [], []
-    for r in recs:
-        uv = r["est"]["uv"]
-        inf = (r["vis"] != 0) & np.isfinite(uv[:, 0])
-        err.append(uv[inf] - r["uv_gt"][inf])
-        cov.append(r["est"]["cov"][inf])
-        vis.append(r["vis"][inf])
-        score.append(r["est"]["score"][inf])
-    err, cov, vis, score = (np.concatenate(x) for x in (err, cov, vis, score))
-    d2 = mahalanobis_sq(err, cov) if len(err) else np.zeros(0)
-    if len(d2) < 40:
-        log(f"calibration: {len(d2)} keypoints found on the validation set, too few to fit; scale 1")
-        bins = {"edges": [], "scales": [1.0], "global": 1.0}
-    else:
-        bins = fit_binned_scales(d2, score)
-    k = bins["global"]
-    per = binned_scale(score, bins) if len(d2) else np.ones(0)
-    d2 = d2 / np.maximum(per, 1e-12) * k  # so that "d2 <= k s^2" below reads the binned calibration
-    cal = {
-        "scales": {"softmax": k},
-        "softmax_bins": bins,
-        "target_s": 1.0,
-        "n_keypoints": int(len(d2)),
-        "t": int(mc),
-        "fitted_on": "validation split, every in-frame keypoint (visible and occluded)",
-        "coverage_s": [1.0, 2.0],
-        "ideal": ideal_coverage(np.array([1.0, 2.0])).tolist(),
-        "coverage_visible": [float((d2[vis == 3] <= k * s * s).mean()) for s in (1.0, 2.0)] if (vis == 3).any() else None,
-        "coverage_occluded": [float((d2[vis != 3] <= k * s * s).mean()) for s in (1.0, 2.0)] if (vis != 3).any() else None,
-    }  # fmt: skip
-    rewrite_checkpoint(model_path, calibration=cal)
-    log(
-        f"calibration: softmax covariances x {', '.join(f'{x:.3g}' for x in bins['scales'])} by score bin "
-        f"(edges {', '.join(f'{x:.3g}' for x in bins['edges'])}) on {len(d2)} validation keypoints"
-    )
-    return {"decoder": decoder, "refine": bool(refine), "validation": {d: {"pck5": s[0], "add": s[1]} for d, s in scores.items()},
-            "validation_refine": {"pck5": with_refine[0], "add": with_refine[1]}, "calibration": cal}  # fmt: skip
+    return chosen
 
 
 def evaluate(args_list: list[str]) -> int:
@@ -456,13 +358,13 @@ def run(args) -> int:
             with Client(nn_ep, name="keyloc-demo") as nn:
                 status = train(nn, args, lm, kp_path, model_path, out / "pool", net, log)
             log.step("train")
-            chosen = choose_and_calibrate(
+            chosen = validate(
                 scene_eps[0], nn_ep, model_path, keypoints, out / "validation", args.mc, lm, log
             )
             log.step("validate")
             ev = ["--model", str(model_path), "--dataset", str(out / "heldout"), "--keypoints", str(kp_path),
                   "--out", str(out / "evaluation"), "--split", "test", "--mc", str(args.mc), "--no-vsd",
-                  "--scene", scene_eps[0], "--nn", nn_ep] + (["--refine"] if chosen["refine"] else [])  # fmt: skip
+                  "--scene", scene_eps[0], "--nn", nn_ep]  # fmt: skip
             if args.no_progress:
                 ev.append("--no-progress")
             rc = evaluate(ev)

@@ -1,4 +1,5 @@
 """`keyloc train --dataset DIR --out model.ckpt [--steps S | --minutes M] [--resume | --overwrite]`: offline training.
+`keyloc train --pool POOL --out model.pt --minutes M [--validation DIR]`: the two-stage estimator (train_pool.py).
 
 In-process (no service needed). Writes the checkpoint (--out, atomically, every --ckpt-every steps and at the
 end), a CSV log (<out>.csv) and a loss/PCK curve (<out>.png). --resume continues from --out: weights, optimizer,
@@ -31,7 +32,19 @@ def add_parser(subparsers) -> None:
 
 
 def _add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dataset", required=True, help="keyloc or BOP dataset folder")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--dataset", help="keyloc or BOP dataset folder (a single network)")
+    g.add_argument(
+        "--pool", help="a view pool (keyloc pool): trains the two-stage estimator, needs --minutes"
+    )
+    p.add_argument(
+        "--validation", default=None, help="--pool: a keyloc dataset to choose settings and calibrate on"
+    )
+    p.add_argument("--two-stage", default=None, help="--pool: JSON file with TwoStageConfig fields")
+    p.add_argument(
+        "--backgrounds", default=None, help="--pool: a folder of background photos for the composites"
+    )
+    p.add_argument("--save-every", type=float, default=120.0, help="--pool: seconds between checkpoints")
     p.add_argument("--out", required=True, help="checkpoint to write (keyloc.ckpt format)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--steps", type=int, help="train until this global step (default 1000)")
@@ -106,6 +119,13 @@ def _run(args: argparse.Namespace) -> int:
     from protocol.threads import configure_threads
 
     configure_threads(use_torch=False)  # KEYLOC_THREADS, before torch is imported (--threads overrides)
+    if args.pool:
+        from scene_server import gl
+
+        gl.preload_torch_compiler()
+        from .train_pool import run_pool
+
+        return run_pool(args)
     import numpy as np
     import torch
 

@@ -180,3 +180,42 @@ def test_a_tiny_two_stage_model_beats_learning_free_predictors_on_held_out_rende
     assert found >= 16 and inside >= 14  # the localiser finds the object
     assert pck["model"] >= 0.25  # a learning-free predictor reaches about 0.03 here
     assert pck["model"] >= 4 * max(pck["constant"], pck["shuffled"], 0.02)
+
+
+def test_keyloc_train_from_a_pool_writes_a_two_stage_checkpoint_and_resumes(obj, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from nn_server.checkpoint import load_checkpoint
+    from nn_server.two_stage import is_two_stage
+    from scene_server.control.pool import PoolSpec, ViewRenderer, pool_manifest
+    from scene_server.control.pool_format import write_manifest
+    from scene_server.control.randomize import RandomizationConfig, for_mesh
+    from tests.conftest import REPO
+
+    _, lm, _, kp_json, _ = obj
+    xyz = np.array([k["xyz"] for k in kp_json["keypoints"]])
+    cfg = for_mesh(RandomizationConfig(width=160, height=120, fx=160.0, fy=160.0, cx=79.5, cy=59.5,
+                                       distance_range_m=(0.25, 0.35)), lm.mesh)  # fmt: skip
+    pool = tmp_path / "pool"
+    spec = PoolSpec(lm.sha256, "m", kp_json["sha256"], cfg.to_json(), 0)
+    write_manifest(pool, pool_manifest(spec, 64, lm, kp_json, "test"), kp_json)
+    vr = ViewRenderer(lm.mesh, xyz, cfg, 0)
+    vr.shard(pool, 0, 64)
+    vr.close()
+    (tmp_path / "ts.json").write_text(json.dumps({**TINY, "localizer_hw": [48, 64], "crop_size": 48}))
+    cmd = [sys.executable, "-m", "clients.cli", "train", "--pool", str(pool), "--out", str(tmp_path / "m.pt"),
+           "--minutes", "0.1", "--two-stage", str(tmp_path / "ts.json")]  # fmt: skip
+    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ck = load_checkpoint(tmp_path / "m.pt")
+    assert is_two_stage(ck) and ck["step"] > 0 and ck["localizer"]["step"] > 0
+    used = ck["two_stage"]["elapsed_s"]
+    assert 0.8 * 6 <= used["keypoints"] <= 6 + 5  # the budget is training time, stopped within a step
+    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--resume" in r.stderr and "--overwrite" in r.stderr
+    r = subprocess.run(cmd + ["--resume"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ck2 = load_checkpoint(tmp_path / "m.pt")
+    assert ck2["step"] > ck["step"] and ck2["two_stage"]["elapsed_s"]["keypoints"] > used["keypoints"] + 3

@@ -194,6 +194,7 @@ def pool_manifest(spec: PoolSpec, n_views: int, lm, kp_json: dict, keyloc_versio
             "diameter_m": float(lm.diameter),
             "sphere_centre_m": [float(v) for v in c],
             "sphere_radius_m": float(r),
+            "hull_m": hull_vertices(lm.mesh).tolist(),
         },
         "keypoints": {
             "file": "keypoints.json",
