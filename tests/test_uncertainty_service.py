@@ -49,7 +49,7 @@ def test_predict_mc_over_the_socket_is_calibrated(nn_service, calibrated_checkpo
     assert [kp["name"] for kp in res["keypoints"]] == ["a", "b", "c", "d"]
 
     # Held-out coverage at s = 1 (what calibration matches): the fraction of the 120 keypoints within
-    # Mahalanobis radius 1 is 1 - exp(-1/2) = 0.393 for a right covariance (measured: 0.41; uncalibrated 0.89).
+    # Mahalanobis radius 1 is 1 - exp(-1/2) = 0.393 for a right covariance (measured: 0.38; uncalibrated 0.89).
     d2 = np.array(d2)
     ideal, tol = 1 - np.exp(-0.5), 0.1
     assert abs(np.mean(d2 <= 1.0) - ideal) <= tol
