@@ -32,7 +32,7 @@ from pathlib import Path
 
 # Network presets: the default is sized for a 2-core CPU and a few minutes of training; tiny is for tests.
 NETS = {
-    "default": {"pool": 4800, "two_stage": {}},
+    "default": {"pool": 3600, "two_stage": {}},
     "tiny": {
         "pool": 640,
         "two_stage": {
@@ -212,7 +212,13 @@ def train(nn, args, lm, kp_path: Path, model_path: Path, pool_dir: Path, net: di
 
     kp_json = json.loads(kp_path.read_text())
     nn.call("load", {"config": two_stage_config(kp_json, lm, net["two_stage"], args.seed)}, timeout_s=120)
-    start = {"source": "pool", "pool": str(pool_dir), "minutes": float(args.minutes)}
+    # the localiser stops first; then the keypoint stage takes the cores the scene services leave idle
+    start = {
+        "source": "pool",
+        "pool": str(pool_dir),
+        "minutes": float(args.minutes),
+        "threads": os.cpu_count() or 1,
+    }
     if args.backgrounds:
         start["backgrounds"] = str(Path(args.backgrounds).resolve())
     nn.call("train_start", start, timeout_s=120, wait_busy_s=60)

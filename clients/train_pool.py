@@ -70,7 +70,11 @@ def run_pool(args) -> int:
         budget = float(model.budget_s)
     else:
         budget = 60.0 * args.minutes + (used if args.resume else 0.0)
-    session = TwoStageSession(model, views, budget, backgrounds=args.backgrounds)
+    import os
+
+    session = TwoStageSession(
+        model, views, budget, backgrounds=args.backgrounds, threads_after=args.threads or os.cpu_count()
+    )
     print(
         f"train: two-stage on {len(views)} pool views ({views.stats()['bytes'] / 1e6:.0f} MB), "
         f"{args.minutes:g} min, from steps {model.kp.step_count}/{model.loc.step_count}",

@@ -159,8 +159,11 @@ def handle_train_start(args: dict, buffers: dict) -> tuple[dict, dict]:
             # a sink (no stage) never samples, so it must not throttle the renderers
             src = TS.ring = RingViews(cap, fill, fresh_max=64 if stages else 1 << 62)
             TS.open_stream({**job, "kind": "view"}, frames, timeout)
+        threads = V.get_int(args, "threads", 1, lo=1, hi=256)
         try:
-            session = TwoStageSession(m, src, minutes * 60.0, backgrounds=backgrounds, stages=tuple(stages))
+            session = TwoStageSession(
+                m, src, minutes * 60.0, backgrounds=backgrounds, stages=tuple(stages), threads_after=threads
+            )
         except ValueError as e:
             raise _bad("backgrounds", str(e)) from None
         TS.session = session

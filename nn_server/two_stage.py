@@ -31,7 +31,7 @@ import dataclasses
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,69 +42,15 @@ from . import checkpoint as C
 from . import composite as CP
 from .heatmaps import HeatmapSpec
 from .trainer import InputConfig, TrainConfig, Trainer
+from .two_stage_data import (  # noqa: F401  (TwoStageConfig and the defaults are re-exported)
+    DEFAULT_KEYPOINT_TRAIN,
+    DEFAULT_LOCALIZER_TRAIN,
+    Sampler,
+    TwoStageConfig,
+)
 
 KIND = "two_stage"
 DECODERS = ("dark", "local", "softargmax")
-
-
-def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
-@dataclass(frozen=True)
-class TwoStageConfig:
-    """Everything of the estimator that is not a weight (stored in the checkpoint's "two_stage" field)."""
-
-    keypoint_model: dict = field(default_factory=lambda: {"name": "cropnet"})
-    localizer_model: dict = field(default_factory=lambda: {"name": "centernet"})
-    crop_size: int = 128
-    side_scale: float = 1.25
-    scale_jitter: tuple[float, float] = (0.85, 1.15)
-    shift_jitter: float = 0.10
-    localizer_hw: tuple[int, int] = (120, 160)
-    sigma_cells: float = 1.25  # keypoint target Gaussian, in heatmap cells
-    decoder: str = "dark"
-    refine: bool = False  # predict: crop again at the box of the first pose (chosen on a validation set)
-    negative_p: float = 0.03  # localiser frames without the object
-    min_score: float = 0.3  # localiser peak below this: "not found"
-    composite: dict = field(default_factory=dict)  # CompositeConfig fields
-    keypoint_train: dict = field(default_factory=dict)  # TrainConfig overrides
-    localizer_train: dict = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if self.decoder not in DECODERS:
-            raise ValueError(f"decoder must be one of {DECODERS}, got {self.decoder!r}")
-        if self.crop_size < 16 or self.crop_size % 4:
-            raise ValueError("crop_size must be a multiple of 4, >= 16")
-        if not 1.0 <= self.side_scale <= 3.0:
-            raise ValueError("side_scale must lie in [1, 3]")
-        CP.CompositeConfig.from_dict(self.composite)
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict | None) -> TwoStageConfig:
-        d = dict(d or {})
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown TwoStageConfig fields {sorted(unknown)}")
-        return cls(**_tuples(d))
-
-
-DEFAULT_KEYPOINT_TRAIN = {
-    "optimizer": "adamw",
-    "lr": 1.5e-3,
-    "weight_decay": 1e-4,
-    "batch_size": 16,
-    "grad_clip": 5.0,
-    "schedule": "cosine_time",
-    "warmup_frac": 0.04,
-    "min_lr_ratio": 0.01,
-    "channels_last": "on",
-    "augment": False,  # the composites are the augmentation
-}
-DEFAULT_LOCALIZER_TRAIN = {**DEFAULT_KEYPOINT_TRAIN, "lr": 2e-3}
 
 
 @dataclass
@@ -198,6 +144,7 @@ class TwoStage:
         self.geometry = geometry
         self.keypoints_xyz = np.asarray(keypoints_xyz, np.float64).reshape(-1, 3)
         self.composite_cfg = CP.CompositeConfig.from_dict(config.composite)
+        self.sampler = Sampler(config)
         k = len(keypoint_names)
         if keypoints is None:
             mc = {**config.keypoint_model, "num_keypoints": k}
@@ -243,58 +190,40 @@ class TwoStage:
 
     # --------------------------------------------------------------------------------------------- data
 
-    def keypoint_sample(
-        self, view, rng: np.random.Generator, backdrops: CP.Backdrops, others=None
-    ) -> CP.Composite:
-        A = CP.crop_affine_for_box(
-            view.box,
-            self.crop_hw,
-            self.config.side_scale,
-            rng,
-            self.config.scale_jitter,
-            self.config.shift_jitter,
-        )
-        return CP.composite(view, A, self.crop_hw, rng, backdrops, self.composite_cfg, others)
+    def keypoint_sample(self, view, rng: np.random.Generator, backdrops: CP.Backdrops, others=None):
+        return self.sampler.keypoint_sample(view, rng, backdrops, others)
 
     def keypoint_batch(
         self, views: list, rng: np.random.Generator, backdrops: CP.Backdrops, others=None
     ) -> dict:
-        comps = [self.keypoint_sample(v, rng, backdrops, others) for v in views]
+        return self.keypoint_tensors(self.sampler.keypoint_arrays(views, rng, backdrops, others))
+
+    def keypoint_tensors(self, a: dict) -> dict:
+        """The keypoint trainer's batch from Sampler.keypoint_arrays' numpy arrays."""
         t = self.kp
-        uv = np.stack([c.uv for c in comps])
-        valid = np.stack([np.isin(c.vis, t.train_cfg.target_vis) for c in comps])
         return {
-            "x": _images_to_tensor(t, np.stack([c.image for c in comps])),
-            "uv": torch.from_numpy(uv).to(t.device),
-            "valid": torch.from_numpy(valid).to(t.device),
+            "x": _images_to_tensor(t, a["images"]),
+            "uv": torch.from_numpy(a["uv"]).to(t.device),
+            "valid": torch.from_numpy(a["valid"]).to(t.device),
         }
 
     def localizer_affine(self, image_size: tuple[int, int]) -> np.ndarray:
-        w, h = image_size
-        return G.resize_affine((h, w), self.config.localizer_hw)
-
-    def localizer_sample(self, view, rng: np.random.Generator, backdrops: CP.Backdrops, others=None):
-        """(image, centre [2], size [2], present) in localiser input px; a negative frame has no object."""
-        A = self.localizer_affine(view.image_size)
-        if rng.uniform() < self.config.negative_p:
-            img = backdrops.background(rng, self.config.localizer_hw, self.composite_cfg.photo_p)
-            return np.ascontiguousarray(img), np.zeros(2), np.ones(2), False
-        c = CP.composite(view, A, self.config.localizer_hw, rng, backdrops, self.composite_cfg, others)
-        centre = np.array([(c.box[0] + c.box[2]) / 2.0, (c.box[1] + c.box[3]) / 2.0])
-        size = np.array([c.box[2] - c.box[0] + A[0, 0], c.box[3] - c.box[1] + A[1, 1]])
-        return c.image, centre, size, True
+        return self.sampler.localizer_affine(image_size)
 
     def localizer_batch(
         self, views: list, rng: np.random.Generator, backdrops: CP.Backdrops, others=None
     ) -> dict:
-        items = [self.localizer_sample(v, rng, backdrops, others) for v in views]
+        return self.localizer_tensors(self.sampler.localizer_arrays(views, rng, backdrops, others))
+
+    def localizer_tensors(self, a: dict) -> dict:
+        """The localiser trainer's batch from Sampler.localizer_arrays' numpy arrays."""
         t = self.loc
         dev = t.device
         return {
-            "x": _images_to_tensor(t, np.stack([i[0] for i in items])),
-            "centre": torch.tensor(np.stack([i[1] for i in items]), dtype=torch.float32, device=dev),
-            "size": torch.tensor(np.stack([i[2] for i in items]), dtype=torch.float32, device=dev),
-            "present": torch.tensor([i[3] for i in items], dtype=torch.bool, device=dev),
+            "x": _images_to_tensor(t, a["images"]),
+            "centre": torch.from_numpy(a["centre"]).to(dev),
+            "size": torch.from_numpy(a["size"]).to(dev),
+            "present": torch.from_numpy(a["present"]).to(dev),
         }
 
     # --------------------------------------------------------------------------------------------- inference
@@ -466,7 +395,10 @@ class StageLoop:
     """
 
     def __init__(self, name: str, trainer: Trainer, make_batch, budget_s: float, elapsed_s: float = 0.0,
-                 queue_size: int = 3, on_step=None, max_steps: int | None = None) -> None:  # fmt: skip
+                 queue_size: int = 3, on_step=None, max_steps: int | None = None, producer=None,
+                 to_batch=None) -> None:  # fmt: skip
+        """make_batch(rng) -> batch, run by a producer thread; or `producer` (two_stage_data.ProducerProcess),
+        whose queue holds numpy batches that `to_batch` turns into the trainer's tensors."""
         import queue
 
         self.name = name
@@ -483,9 +415,10 @@ class StageLoop:
         self.history: list[tuple[int, float, float, float]] = []  # (step, seconds, loss, lr)
         self.error: str | None = None
         self.on_step = on_step
-        self.max_steps = (
-            max_steps  # a step budget instead of (or before) the time budget: tests, reproducible runs
-        )
+        # a step budget instead of (or before) the time budget: tests, reproducible runs
+        self.max_steps = max_steps
+        self.producer = producer
+        self.to_batch = to_batch
         self._threads: list[threading.Thread] = []
 
     def done(self) -> bool:
@@ -525,11 +458,23 @@ class StageLoop:
         import queue
 
         t_last = time.perf_counter()
+        source = self.producer.queue if self.producer is not None else self.queue
         while not self.done():
             t0 = time.perf_counter()
             try:
-                batch = self.queue.get(timeout=0.1)
+                batch = source.get(timeout=0.1)
+                if self.to_batch is not None:
+                    if "error" in batch:
+                        self.error = batch["error"]
+                        self.stop_event.set()
+                        return
+                    batch = self.to_batch(batch)
             except queue.Empty:
+                if self.producer is not None and not self.producer.process.is_alive():
+                    code = self.producer.process.exitcode
+                    self.error = f"{self.name}: its producer process exited (code {code}) without a batch"
+                    self.stop_event.set()
+                    return
                 t1 = time.perf_counter()
                 if self.steps:  # waiting before the first batch is start-up, not a data stall
                     self.data_wait_s += t1 - t0
@@ -558,16 +503,30 @@ class StageLoop:
                 self.on_step(self)
 
     def start(self) -> None:
-        for fn, tag in ((self._produce, "data"), (self._train, "train")):
+        jobs = [(self._train, "train")]
+        if self.producer is not None:
+            self.producer.start()
+        else:
+            jobs.append((self._produce, "data"))
+        for fn, tag in jobs:
             th = threading.Thread(target=fn, name=f"keyloc-{self.name}-{tag}", daemon=True)
             th.start()
             self._threads.append(th)
+        if self.producer is not None:  # the producer process ends with the training thread
+            th = threading.Thread(target=self._reap, name=f"keyloc-{self.name}-reap", daemon=True)
+            th.start()
+
+    def _reap(self) -> None:
+        self._threads[0].join()
+        self.producer.stop()
 
     def stop(self, timeout: float = 30.0) -> None:
         self.stop_event.set()
         for th in self._threads:
             th.join(timeout)
         self._threads = []
+        if self.producer is not None:
+            self.producer.stop()
 
     def join(self, timeout: float | None = None) -> None:
         for th in self._threads:

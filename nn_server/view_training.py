@@ -22,59 +22,17 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import composite as CP
 from .two_stage import StageLoop, TwoStage
+from .two_stage_data import PoolViews  # noqa: F401  (re-exported: the pool source lives without torch)
 
 DEFAULT_LEASE = 8
 LEASE_TIMEOUT_S = 10.0
-
-
-class PoolViews:
-    """Views of a pool on disk (scene_server.control.pool_format.Pool), with an LRU of decoded views."""
-
-    def __init__(self, path: str, keypoints_sha256: str | None = None, cache: int = 512) -> None:
-        from scene_server.control.pool_format import Pool
-
-        self.pool = Pool(path, keypoints_sha256=keypoints_sha256)
-        if len(self.pool) == 0:
-            from scene_server.control.pool_format import PoolError
-
-            raise PoolError(f"{path}: the pool holds no finished view yet")
-        self._cache: OrderedDict[int, object] = OrderedDict()
-        self._size = cache
-        self._lock = threading.Lock()
-
-    def __len__(self) -> int:
-        return len(self.pool)
-
-    def get(self, i: int):
-        with self._lock:
-            v = self._cache.get(i)
-            if v is not None:
-                self._cache.move_to_end(i)
-                return v
-        v = self.pool.view(i)
-        with self._lock:
-            self._cache[i] = v
-            while len(self._cache) > self._size:
-                self._cache.popitem(last=False)
-        return v
-
-    def sample(self, rng: np.random.Generator, n: int) -> list | None:
-        return [self.get(int(i)) for i in rng.integers(0, len(self.pool), n)]
-
-    def stats(self) -> dict:
-        return {
-            "kind": "pool",
-            "path": str(self.pool.root),
-            "views": len(self.pool),
-            "bytes": self.pool.nbytes(),
-        }
 
 
 class RingViews:
@@ -285,7 +243,10 @@ class TwoStageSession:
         others: list | None = None,
         batch_size: int | None = None,
         stages: tuple[str, ...] = ("keypoints", "localizer"),
+        threads_after: int | None = None,
     ) -> None:
+        """threads_after: torch threads for the keypoint stage once the localiser's (shorter) budget is used, when
+        the two share this process's cores (the NN service training from a pool, with nothing else busy)."""
         self.model = model
         self.source = source
         self.budget_s = float(budget_s)
@@ -297,12 +258,38 @@ class TwoStageSession:
         }
         self.others = others
         self.loops: dict[str, StageLoop] = {}
+        self.threads_after = threads_after
         for name in stages:
             trainer = model.kp if name == "keypoints" else model.loc
             bs = batch_size or trainer.train_cfg.batch_size
             make = self._maker(name, bs)
-            self.loops[name] = StageLoop(name, trainer, make, self.budget_s, model.elapsed_s.get(name, 0.0))
+            # the localiser converges in a fraction of the keypoint network's steps: its core then goes to the
+            # keypoint network (threads_after)
+            budget = self.budget_s * (model.config.localizer_budget_fraction if name == "localizer" else 1.0)
+            on_step = self._on_localizer_step if name == "localizer" else None
+            producer = to_batch = None
+            if isinstance(source, PoolViews) and others is None:
+                # a pool on disk: compositing in a process of its own (two_stage_data module doc)
+                from .two_stage_data import ProducerProcess
+
+                producer = ProducerProcess(
+                    name, str(source.pool.root), model.config.to_dict(), tuple(trainer.train_cfg.target_vis),
+                    int(trainer.np_rng.integers(1 << 30)), bs, backgrounds,
+                )  # fmt: skip
+                to_batch = model.keypoint_tensors if name == "keypoints" else model.localizer_tensors
+            self.loops[name] = StageLoop(
+                name, trainer, make, budget, model.elapsed_s.get(name, 0.0), on_step=on_step,
+                producer=producer, to_batch=to_batch,
+            )  # fmt: skip
         self.started_at: float | None = None
+        self.boosted = False
+
+    def _on_localizer_step(self, loop: StageLoop) -> None:
+        if loop.done() and self.threads_after and not self.boosted and "keypoints" in self.loops:
+            import torch
+
+            self.boosted = True
+            torch.set_num_threads(int(self.threads_after))
 
     def _maker(self, name: str, bs: int):
         backdrops = self.backdrops[name]
@@ -318,6 +305,9 @@ class TwoStageSession:
 
     def start(self) -> None:
         self.started_at = time.monotonic()
+        loc = self.loops.get("localizer")
+        if loc is not None and loc.done():  # a resumed run whose localiser had finished
+            self._on_localizer_step(loc)
         for loop in self.loops.values():
             loop.start()
 

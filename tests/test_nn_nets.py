@@ -32,8 +32,13 @@ def _model(name, extra, k=5):
     return _BUILT[key]
 
 
-def test_all_five_networks_are_registered():
-    assert model_names() == ["dream", "filtering", "hourglass", "resnet_reg", "roked"]
+def test_every_network_is_registered_and_imports():
+    # the thesis's five single networks and the two-stage estimator's two (nets/cropnet.py, nets/centernet.py)
+    assert model_names() == ["centernet", "cropnet", "dream", "filtering", "hourglass", "resnet_reg", "roked"]
+    from nn_server.nets.common import config_from_dict
+
+    for name in model_names():
+        assert config_from_dict({"name": name}).name == name
 
 
 @pytest.mark.parametrize("name,extra", CASES)

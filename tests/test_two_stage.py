@@ -97,9 +97,9 @@ def test_an_image_without_the_object_gets_the_not_found_reply_over_the_socket(ob
         c.call("load", {"path": str(path)})
         grey = np.full((120, 160, 3), 128, np.uint8)
         res, _ = c.call("predict", {"t": 1}, {"image": grey})
-        # an untrained localiser starts at CenterNet's prior sigmoid(-2.19) = 0.10, under min_score 0.3
+        # an untrained localiser starts at CenterNet's prior sigmoid(-2.19) = 0.10, under min_score 0.2
         assert res["found"] is False and res["keypoints"] == [] and res["box"] is None
-        assert "below 0.3" in res["reason"] and res["localizer_score"] < 0.3
+        assert "below 0.2" in res["reason"] and res["localizer_score"] < 0.2
         res, _ = c.call("predict", {"t": 2, "box": [40, 30, 90, 80]}, {"image": grey})
         assert (
             res["found"] is True
