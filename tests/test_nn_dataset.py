@@ -6,6 +6,7 @@ import numpy as np
 from nn_synth import synth_frames, write_dataset
 
 from nn_server.dataset import DatasetSamples, index_dataset
+from scene_server.generate.keypoints_file import canonical_sha256
 
 
 def test_keyloc_dataset_samples_come_back_as_written(tmp_path):
@@ -24,6 +25,9 @@ def test_keyloc_dataset_samples_come_back_as_written(tmp_path):
 def test_real_lmo_keypoints_projected_from_gt_fall_in_the_object_box(shared_data, tmp_path):
     root = shared_data / "lmo_bop_subset"
     sem = json.loads((root / "kpts3d_semantic_keypoints.json").read_text())["lmo"]["1"]
+    names = [f"kp{i:02d}" for i in range(len(sem))]
+    xyz = np.asarray(sem, np.float64) / 1000.0  # BOP millimetres -> keyloc metres
+    sha = canonical_sha256(names, xyz)
     kp_file = tmp_path / "ape.json"
     kp_file.write_text(
         json.dumps(
@@ -32,16 +36,16 @@ def test_real_lmo_keypoints_projected_from_gt_fall_in_the_object_box(shared_data
                 "version": 1,
                 "units": "m",
                 "frame": "mesh",
-                "sha256": "lmo-ape-semantic",
+                "sha256": sha,
                 "keypoints": [
                     {
-                        "name": f"kp{i:02d}",
-                        "xyz": (np.asarray(p) / 1000.0).tolist(),
+                        "name": names[i],
+                        "xyz": p.tolist(),
                         "normal": [0, 0, 1],
                         "source": "imported",
                         "link": None,
                     }
-                    for i, p in enumerate(sem)
+                    for i, p in enumerate(xyz)
                 ],
             }
         )
@@ -51,7 +55,7 @@ def test_real_lmo_keypoints_projected_from_gt_fall_in_the_object_box(shared_data
     gt = json.loads((scene / "scene_gt.json").read_text())
     gt_info = json.loads((scene / "scene_gt_info.json").read_text())
     with_ape = [k for k, insts in gt.items() if any(i["obj_id"] == 1 for i in insts)]
-    assert len(refs) == len(with_ape) and kset.sha256 == "lmo-ape-semantic"
+    assert len(refs) == len(with_ape) and kset.sha256 == sha
     ds = DatasetSamples(refs[:8])
     for ref, s in zip(refs[:8], ds):
         assert s.image.shape == (480, 640, 3)

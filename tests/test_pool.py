@@ -86,7 +86,9 @@ def test_a_windowed_view_has_the_pixels_of_the_full_render(rendered):
         n_px += int(both.sum())
         n_diff += int((d > 0).sum())
         n_far += int((d > 1).sum())
-    print(f"{n_diff} of {n_px} pixels differ, {n_far} by more than one level; {n_mask_diff} silhouette pixels")
+    print(
+        f"{n_diff} of {n_px} pixels differ, {n_far} by more than one level; {n_mask_diff} silhouette pixels"
+    )
     assert n_diff / n_px < 2e-3
     assert n_far / n_px < 1e-4
     assert n_mask_diff <= 5
