@@ -5,7 +5,9 @@ returns the predict result of docs/formats.md:
 
     {"keypoints": [{"name", "uv", "cov", "score", "visible_pred", "used"}],
      "pose": {"R", "t", "frame": "T_cam_model", "method", "inliers", "reproj_err_px", "cov6", "success", ...},
-     "timing_ms": {"decode", "nn", "pnp", "total"}, ...}
+     "timing_ms": {"decode", "nn", "pnp", "total"},
+     "confidence": {"chi2", "dof", "p_value", "n_inliers", "inlier_fraction", "localizer_score", "score",
+                    "valid", "threshold", "reasons", "fitted"}, ...}
 
 - The keypoints come back from the NN service in the order of the keypoint-set file (the checkpoint stores the
   set's sha256 and the request carries it, so a mismatch is refused by the NN service).
@@ -15,6 +17,10 @@ returns the predict result of docs/formats.md:
   the network, because the network was trained on pinhole renders; keypoints, covariances and the pose are then
   in that undistorted image (`image_frame: "undistorted"`).
 - Too few usable keypoints is a result, not an error: pose.success is false and pose.notes says why.
+- `confidence` (confidence.py): the χ² of the inliers' covariance-weighted residuals, the inlier fraction and
+  the localiser score of the first pass, combined with the parameters stored in the checkpoint's
+  calibration["pose_confidence"] (or PredictConfig.confidence) into `valid`; "object absent" is the localiser's
+  not-found reply with valid false.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from protocol.client import Client, RemoteError
 from protocol.service import Image
 from scene_server.camera import Camera, project, undistort_image
 
+from . import confidence as conf
 from .pnp import DEFAULT_METHOD, DEFAULT_RANSAC_PX, METHODS, select_keypoints
 
 DEFAULT_MIN_SCORE = 0.1
@@ -161,6 +168,9 @@ class PredictConfig:
     # How the image travels to the NN service. "raw" (default): 0.9 MB for 640x480 on loopback, measured ~65 ms
     # cheaper per call here than "png" (lossless, smaller; for remote links). See bench/predict.py.
     encoding: str = "raw"
+    # fitted pose-confidence parameters (confidence.fit_pose_confidence); None: the checkpoint's
+    # calibration["pose_confidence"], else the unfitted χ² test
+    confidence: dict | None = None
 
 
 class Predictor:
@@ -192,6 +202,9 @@ class Predictor:
             self.config.min_score = TWO_STAGE_MIN_SCORE if self.two_stage else DEFAULT_MIN_SCORE
         if self.config.refine is None:
             self.config.refine = bool(self.two_stage and (info.get("config") or {}).get("refine"))
+        stored = (info.get("calibration") or {}).get("pose_confidence")
+        params = self.config.confidence if self.config.confidence is not None else stored
+        self.confidence_params = conf.check_params(params) if params is not None else None
 
     def close(self) -> None:
         self.scene.close()
@@ -288,6 +301,8 @@ class Predictor:
         t2 = time.perf_counter()
         if nn.get("found") is False:
             return self._not_found(nn, camera, undistorted, decode_ms, t0, t1, t2)
+        # the refine pass crops at the caller's box and has no localiser score: the first pass's is the one
+        localizer_score = nn.get("localizer_score")
         size = (camera.width, camera.height)
         uv, cov, score, used, pose = self._keypoints_and_pose(nn, camera.K, size)
         refined = False
@@ -301,6 +316,7 @@ class Predictor:
                     nn = nn2
                     uv, cov, score, used, pose = self._keypoints_and_pose(nn, camera.K, size)
                     refined = True
+        confidence = self.confidence(uv, cov, used, pose, camera.K, localizer_score)
         t3 = time.perf_counter()
         out_kps = []
         for j, k in enumerate(nn["keypoints"]):
@@ -321,6 +337,7 @@ class Predictor:
             "box": nn.get("box"),
             "box_source": "pose" if refined else nn.get("box_source"),
             "localizer_score": nn.get("localizer_score"),
+            "confidence": confidence,
             "timing_ms": {
                 "decode": decode_ms,
                 "undistort": 1e3 * (t1 - t0),
@@ -345,7 +362,8 @@ class Predictor:
     ) -> dict:
         """Keypoints and pose of one (undistorted) image as arrays, for evaluation: {"uv" [K, 2] (NaN when the
         localiser found nothing), "cov", "score", "used" (bool mask), "pose", "found", "box", "localizer_score",
-        "nn"}; with config.refine, the second pass's."""
+        "confidence", "keypoints_xyz", "nn"}; with config.refine, the second pass's (the confidence takes the
+        first pass's localiser score)."""
         spec = spec or self.config.pnp
         n = len(self.keypoints.names)
         nn = self.nn_predict(image)
@@ -360,8 +378,11 @@ class Predictor:
                 "found": False,
                 "box": None,
                 "localizer_score": nn.get("localizer_score"),
+                "confidence": self.confidence_not_found(nn),
+                "keypoints_xyz": self.keypoints.xyz,
                 "nn": nn,
             }
+        localizer_score = nn.get("localizer_score")
         uv, cov, score, used, pose = self._keypoints_and_pose(nn, K, image_size, spec)
         if self.config.refine and self.two_stage and pose.get("success"):
             from .crop import box_from_hull
@@ -383,8 +404,30 @@ class Predictor:
             "found": True,
             "box": None if nn.get("box") is None else np.asarray(nn["box"], np.float64),
             "localizer_score": nn.get("localizer_score"),
+            "confidence": self.confidence(uv, cov, used, pose, K, localizer_score),
+            "keypoints_xyz": self.keypoints.xyz,
             "nn": nn,
         }
+
+    def confidence(
+        self,
+        uv: np.ndarray,
+        cov: np.ndarray,
+        used: np.ndarray,
+        pose: dict,
+        K: np.ndarray,
+        localizer_score: float | None,
+    ) -> dict:
+        """The result's `confidence` (confidence.py) of a pose from these keypoints; `used` indexes them (or is
+        a bool mask)."""
+        stats = pose_statistics(self.keypoints.xyz, uv, cov, used, pose, K, localizer_score)
+        return conf.decide(stats, self.confidence_params)
+
+    def confidence_not_found(self, nn: dict) -> dict:
+        """The `confidence` when the localiser found no object: valid false, "object not found"."""
+        out = conf.decide(None, self.confidence_params, found=False)
+        out["localizer_score"] = nn.get("localizer_score")
+        return out
 
     def _keypoints_and_pose(self, nn: dict, K: np.ndarray, image_size: tuple[int, int], spec=None):
         kps = nn["keypoints"]
@@ -405,6 +448,7 @@ class Predictor:
             "box": None,
             "box_source": nn.get("box_source"),
             "localizer_score": nn.get("localizer_score"),
+            "confidence": self.confidence_not_found(nn),
             "timing_ms": {
                 "decode": decode_ms,
                 "undistort": 1e3 * (t1 - t0),
@@ -423,6 +467,38 @@ class Predictor:
             "mc": self.config.mc,
             "min_score": self.config.min_score,
         }
+
+
+def pose_statistics(
+    xyz: np.ndarray,
+    uv: np.ndarray,
+    cov: np.ndarray,
+    used: np.ndarray,
+    pose: dict,
+    K: np.ndarray,
+    localizer_score: float | None,
+) -> dict | None:
+    """confidence.pose_statistics of a result's pose (None when PnP found none), its covariances floored as for
+    PnP (floor_covariances); `used` indexes the keypoints given to PnP (or is a bool mask), pose["inliers"]
+    indexes the full list."""
+    if not pose.get("success"):
+        return None
+    used = np.flatnonzero(used) if np.asarray(used).dtype == bool else np.asarray(used, np.int64)
+    c = np.asarray(cov, np.float64)
+    if len(used) and np.all(np.isfinite(c[used])):
+        c = c.copy()
+        c[used] = floor_covariances(c[used])[0]
+    return conf.pose_statistics(
+        xyz,
+        uv,
+        c,
+        K,
+        np.asarray(pose["R"], np.float64),
+        np.asarray(pose["t"], np.float64),
+        np.asarray(pose.get("inliers") or [], np.int64),
+        len(used),
+        localizer_score,
+    )
 
 
 COV_FLOOR_PX2 = 1.0 / 12.0  # the variance of a uniform one-pixel quantisation error
