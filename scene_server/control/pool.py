@@ -14,6 +14,10 @@ the intrinsics and the lights of the full frame) with the object alone, rendered
   object (scene_server.control.groundtruth.keypoint_ground_truth: 2 self-occluded, 3 visible), 0 where a
   keypoint falls outside the full image; the amodal box from the window's silhouette, which is never cut by the
   image border.
+- Symmetric objects (`symmetries`, a scene_server.generate.symmetry.Symmetries): the view is rendered at the
+  sampled pose, and its pose and keypoint labels (R, t, uv, z, vis) are those of the equivalent pose closest to
+  the identity (symmetry.canonical_pose), so that views that look the same get the same labels. Without a
+  declaration nothing changes (the same bytes), and the pool's identity gains a `symmetries` entry only with one.
 - A view depends on (seed, index) only: the same view is the same bytes on every worker and after a resume.
 
 `render_shards` renders and writes whole shards with one Renderer (the scene service's `render_pool` op and the
@@ -53,9 +57,11 @@ class PoolSpec:
     keypoints_sha256: str
     config: dict  # RandomizationConfig.to_json(), object geometry filled in (for_mesh)
     seed: int
+    # a declared symmetry's Symmetries.transforms_json() (the labels depend on it); None: none declared
+    symmetries: dict | None = None
 
     def identity(self) -> dict:
-        return {
+        out = {
             "seed": int(self.seed),
             "randomization": self.config,
             "mesh_sha256": self.mesh_sha256,
@@ -63,6 +69,9 @@ class PoolSpec:
             "keypoints_sha256": self.keypoints_sha256,
             "window": f"per view, square, {TILE}-px tile grid",
         }
+        if self.symmetries is not None:
+            out["symmetries"] = self.symmetries
+        return out
 
 
 def hull_vertices(mesh) -> np.ndarray:
@@ -93,8 +102,11 @@ def view_window(
     return int(x0), int(y1 - side), int(side)
 
 
-def render_view(renderer, config: RandomizationConfig, seed: int, index: int, mesh, hull, kp_xyz) -> PoolView:
-    """View `index` of the pool (module doc), rendered with `renderer` (any size; it is resized per window)."""
+def render_view(
+    renderer, config: RandomizationConfig, seed: int, index: int, mesh, hull, kp_xyz, symmetries=None
+) -> PoolView:
+    """View `index` of the pool (module doc), rendered with `renderer` (any size; it is resized per window);
+    with `symmetries` its labels are taken under the canonical equivalent pose (module doc)."""
     from scene_server.camera import project
     from scene_server.render import SceneObject
 
@@ -112,6 +124,11 @@ def render_view(renderer, config: RandomizationConfig, seed: int, index: int, me
     res = renderer.render(
         obj, Kw, lights=frame_lights(p), ambient=tuple(p.ambient), bg_color=(0, 0, 0), width=S, height=S
     )
+    if symmetries is not None:  # the same image; the labels of its canonical equivalent pose
+        from scene_server.generate.symmetry import canonical_pose
+
+        R, t = canonical_pose(R, t, symmetries)
+        obj = [SceneObject(mesh=mesh, R=R, t=t)]
     mask = res.depth > 0
     ys, xs = np.nonzero(mask)
     uv, z = project(kp_xyz, K, R, t)
@@ -150,7 +167,10 @@ def render_view(renderer, config: RandomizationConfig, seed: int, index: int, me
 class ViewRenderer:
     """One object, keypoint set and randomization, with its Renderer: renders views and whole shards."""
 
-    def __init__(self, mesh, kp_xyz: np.ndarray, config: RandomizationConfig, seed: int) -> None:
+    def __init__(
+        self, mesh, kp_xyz: np.ndarray, config: RandomizationConfig, seed: int, symmetries=None
+    ) -> None:
+        from scene_server.generate.symmetry import as_symmetries
         from scene_server.render import Renderer
 
         self.mesh = mesh
@@ -158,10 +178,13 @@ class ViewRenderer:
         self.kp = np.asarray(kp_xyz, np.float64).reshape(-1, 3)
         self.config = config
         self.seed = int(seed)
+        self.symmetries = as_symmetries(symmetries)  # None: asymmetric (no declaration, or an empty one)
         self.renderer = Renderer(2 * TILE, 2 * TILE)
 
     def view(self, index: int) -> PoolView:
-        return render_view(self.renderer, self.config, self.seed, index, self.mesh, self.hull, self.kp)
+        return render_view(
+            self.renderer, self.config, self.seed, index, self.mesh, self.hull, self.kp, self.symmetries
+        )
 
     def shard(self, root: str | Path, shard: int, n_views: int) -> int:
         """Render and write shard `shard` of an n_views pool; returns the views written."""
