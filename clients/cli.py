@@ -11,7 +11,8 @@ import sys
 from protocol import keyloc_version
 
 COMMANDS = (
-    "seed", "annotate", "generate", "pool", "stream", "train", "export", "predict", "evaluate", "score", "demo",
+    "seed", "annotate", "symmetry", "generate", "pool", "stream", "train", "export", "predict", "evaluate", "score",
+    "demo",
 )  # fmt: skip
 
 
