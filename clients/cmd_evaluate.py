@@ -1,5 +1,6 @@
 """keyloc evaluate --model m.pt --dataset DIR --keypoints kp.json --out REPORT [--split test] [--obj-id N]
                 [--models DIR] [--targets FILE] [--pnp SPEC ...] [--mc T] [--cov-method M ...]
+                [--fit-confidence [--false-alarm A] [--confidence-out M2.pt]] [--absent DIR]
 
 Runs Convert (NN predict -> PnP) over every target of a BOP dataset, synthetic or real, and writes to REPORT/:
 metrics.json (every metric of the scoring library, per target and aggregated), estimates.csv (BOP results
@@ -10,6 +11,14 @@ contact_sheet.png.
 Comparisons take one flag: several --model files, several --pnp specs ("[ransac+]METHOD[+lm|+weighted]") or
 several --cov-method names each add runs (the cross product) to the same report. The network runs once per
 image for each (model, covariance method); the PnP variants reuse its keypoints.
+
+Pose confidence (docs/guide/convert.md, "Pose confidence"): every run reports how many wrong poses (ADD(-S) ≥
+0.1 d) its `valid` flag refuses and how many correct ones it keeps, and the ROC curve (confidence_roc.png).
+--fit-confidence fits the confidence's parameters on this dataset (use a VALIDATION set, never the held-out
+one) at --false-alarm (default 0.05) and stores them in the checkpoint's calibration["pose_confidence"]
+(atomically, in place or in --confidence-out); the report's confidence figures are then in-sample. --absent DIR
+predicts every image in DIR (PNG or JPEG, the dataset's camera; images without the object) and reports the
+fraction flagged.
 """
 
 from __future__ import annotations
@@ -72,6 +81,25 @@ def add_parser(subparsers) -> None:
     p.add_argument("--max-targets", type=int, default=None, help="evaluate only the first N targets")
     p.add_argument("--no-vsd", action="store_true", help="skip AR_VSD even where the dataset has depth")
     p.add_argument("--contact", type=int, default=12, help="overlays in the contact sheet (default 12)")
+    p.add_argument(
+        "--fit-confidence",
+        action="store_true",
+        help="fit the pose confidence on this (validation) dataset and store it in the checkpoint",
+    )
+    p.add_argument(
+        "--false-alarm",
+        type=float,
+        default=0.05,
+        help="--fit-confidence: fraction of correct poses flagged at the threshold (default 0.05)",
+    )
+    p.add_argument(
+        "--confidence-out",
+        default=None,
+        help="--fit-confidence: write the checkpoint with the fitted confidence here (default: in place)",
+    )
+    p.add_argument(
+        "--absent", default=None, help="folder of images without the object: report how many are flagged"
+    )
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--scene", default=None, help="scene_server endpoint (default: start one on loopback)")
     p.add_argument("--nn", default=None, help="nn_server endpoint (default: start one on loopback)")
@@ -148,6 +176,65 @@ def gt_record_fields(frame, inst, kp3d, obj, width: int, height: int, dataset_kp
     return {"uv_gt": uv_gt, "vis": vis, "bbox_obj": bbox, "px_count_all": area}
 
 
+def check_confidence_target(model_path: str) -> None:
+    """--fit-confidence writes into a two-stage checkpoint only: the NN service reports its calibration (where
+    the Predictor reads calibration["pose_confidence"]) for two-stage models. Raises ValueError otherwise."""
+    import torch
+
+    torch.set_num_threads(1)
+    from nn_server import checkpoint as C
+    from nn_server.two_stage import is_two_stage
+
+    try:
+        ck = C.load_checkpoint(model_path)
+    except C.CheckpointError as e:
+        raise ValueError(str(e)) from None
+    if not is_two_stage(ck):
+        raise ValueError(
+            f"--fit-confidence: {model_path} is not a two-stage checkpoint (only those carry it)"
+        )
+
+
+def store_pose_confidence(model_path: str | Path, params: dict, out_path: str | Path | None = None) -> Path:
+    """Write the checkpoint with calibration["pose_confidence"] = params to out_path (default: model_path),
+    atomically (nn_server.checkpoint.save_checkpoint: *.tmp, fsync, os.replace)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from nn_server import checkpoint as C
+    from scene_server.convert.confidence import check_params
+
+    ck = C.load_checkpoint(model_path)
+    ck["calibration"] = {**(ck.get("calibration") or {}), "pose_confidence": check_params(params)}
+    return C.save_checkpoint(out_path or model_path, ck)
+
+
+def absent_images(folder: Path) -> list[Path]:
+    """The PNG and JPEG files of a folder, sorted; ValueError when there are none."""
+    files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+    if not files:
+        raise ValueError(f"--absent {folder}: no PNG or JPEG images")
+    return files
+
+
+def fit_confidence(run_, obj, false_alarm: float, dataset: str) -> dict:
+    """Fit the pose confidence on a run's records (scene_server/convert/confidence.py)."""
+    from scene_server.convert import confidence as conf
+    from scene_server.convert.evaluate import pose_correct
+
+    recs = [
+        r
+        for r in run_.records
+        if r.success and r.confidence is not None and r.confidence["n_inliers"] is not None
+    ]
+    return conf.fit_pose_confidence(
+        [conf.stats_of(r.confidence) for r in recs],
+        [pose_correct(r, obj) for r in recs],
+        false_alarm,
+        fitted_on=f"{dataset}: {len(run_.records)} targets, {len(recs)} poses, ADD(-S) < 0.1 d as correct",
+    )
+
+
 def run(args) -> int:
     import numpy as np
     from tqdm import tqdm
@@ -159,6 +246,7 @@ def run(args) -> int:
         Run,
         TargetRecord,
         aggregate,
+        redecide,
         scenes_from_records,
         write_outputs,
     )
@@ -189,6 +277,13 @@ def run(args) -> int:
             targets = targets[: args.max_targets]
         if not targets:
             raise ValueError(f"no targets for object {obj_id}")
+        if args.fit_confidence:
+            if len(args.model) != 1:
+                raise ValueError("--fit-confidence takes one --model")
+            if not 0.0 < args.false_alarm < 1.0:
+                raise ValueError(f"--false-alarm must be in (0, 1), got {args.false_alarm}")
+            check_confidence_target(args.model[0])
+        absent = absent_images(Path(args.absent)) if args.absent else []
         kp3d = keypoints.xyz
         obj = load_object(dataset, obj_id, Path(args.models) if args.models else None, kp3d)
         ds_kp = dataset.keypoints_xyz(obj_id)
@@ -200,6 +295,7 @@ def run(args) -> int:
         return 1
 
     runs: list[Run] = []
+    first_frame = dataset.frame(int(targets[0]["scene_id"]), int(targets[0]["im_id"]))
     gt_lists: dict = {}
     overlays_src: dict = {}
     n_jobs = len(args.model) * len(args.cov_method) * len(targets)
@@ -273,17 +369,46 @@ def run(args) -> int:
                                         box_pred=est["box"],
                                         found=est["found"],
                                         localizer_score=est["localizer_score"],
+                                        confidence=est["confidence"],
                                         **gtf,
                                     )
                                 )
                             if len(overlays_src) < 10_000:
                                 overlays_src.setdefault(frame.key, frame)
                             bar.update(1)
+                        size = (w, h)  # the dataset's camera (the last target's image)
+                        for path in absent:
+                            image = _read_rgb(path)
+                            h, w = image.shape[:2]
+                            if (w, h) != size:
+                                raise ValueError(
+                                    f"--absent {path}: {w}x{h}, the dataset's images are {size[0]}x{size[1]}"
+                                )
+                            for run_, spec in zip(group, run_specs):
+                                est = predictor.estimate(image, first_frame.K, (w, h), spec)
+                                run_.absent.append({**est["confidence"], "found": bool(est["found"])})
     except (RemoteError, ServiceTimeout, ValueError, RuntimeError) as e:
         bar.close()
         print(f"keyloc evaluate: {e}", file=sys.stderr)
         return 1
     bar.close()
+
+    fitted = None
+    if args.fit_confidence:
+        try:
+            fitted = fit_confidence(runs[0], obj, args.false_alarm, str(root))
+            dest = store_pose_confidence(args.model[0], fitted, args.confidence_out)
+        except (ValueError, OSError) as e:
+            print(f"keyloc evaluate: --fit-confidence: {e}", file=sys.stderr)
+            return 1
+        for run_ in runs:
+            redecide(run_, fitted)
+        det = fitted["validation_detection"]
+        print(
+            f"pose confidence: {fitted['score']} score, threshold {fitted['threshold']:.4g} on {fitted['n_correct']} "
+            f"correct and {fitted['n_wrong']} wrong poses: {fitted['validation_false_alarm']:.1%} of the correct "
+            f"flagged, {'-' if det is None else f'{det:.1%}'} of the wrong; wrote {dest}"
+        )
 
     scenes = scenes_from_records(runs[0].records, gt_lists)
     depth_loader = None
@@ -309,6 +434,8 @@ def run(args) -> int:
         "units": {"length": "m", "angle": "deg", "pixel": "px"},
         "runs": {},
     }
+    if fitted is not None:
+        metrics["confidence_fit"] = {**fitted, "written_to": str(args.confidence_out or args.model[0])}
     for run_ in tqdm(runs, desc="score", unit="run", disable=args.no_progress, file=sys.stderr):
         metrics["runs"][run_.label] = aggregate(run_, objects, targets, scenes, depth_loader)
     written = write_outputs(out, metrics, runs)
@@ -347,4 +474,26 @@ def run(args) -> int:
         f"{runs[0].label}: {a['n_success']}/{a['n_targets']} poses, ADD(-S)<0.1d {a['recall']['ad_0.1d']:.3f}, "
         f"PCK {a['keypoints']['pck_bbox005'] if a['keypoints']['pck_bbox005'] is not None else float('nan'):.3f}"
     )
+    c = a.get("confidence") or {}
+    if c.get("available"):
+
+        def pct(v):
+            return "-" if v is None else f"{v:.1%}"
+
+        ab = c.get("absent")
+        print(
+            f"pose confidence ({'fitted' if c['fitted'] else 'unfitted chi2 test'}, threshold {c['threshold']:.4g}): "
+            f"wrong flagged {pct(c['wrong_flagged'])} of {c['n_wrong']}, correct kept {pct(c['correct_kept'])} "
+            f"of {c['n_correct']}, no pose {c['n_no_pose']}"
+            + ("" if ab is None else f", absent flagged {pct(ab['flagged'])} of {ab['n_images']}")
+        )
     return 0
+
+
+def _read_rgb(path: Path):
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"{path}: not an image")
+    return img[:, :, ::-1].copy()

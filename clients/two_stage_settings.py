@@ -6,7 +6,13 @@ frame: the estimate and its ground truth) and
 2. keeps the refine pass (crop again at the box of the first pose) when it raises ADD < 0.1 d recall (t = 1);
 3. fits the covariance scales on every in-frame keypoint (visible and occluded) at t passes, one per bin of the
    keypoints' scores (nn_server/uncertainty/calibration.py fit_binned_scales), and reports coverage at s = 1, 2
-   over visible and over occluded keypoints separately.
+   over visible and over occluded keypoints separately;
+4. fits the pose confidence (scene_server/convert/confidence.py) on the same records, their covariances
+   rescaled to the new calibration (the poses and inliers do not depend on the covariances: RANSAC, EPnP and
+   LM are unweighted), poses labelled correct when ADD < 0.1 d, and stores it as calibration["pose_confidence"].
+   It needs the Predictor's estimates (inliers, localiser score, the applied covariance scale); the in-process
+   estimates of `keyloc train --pool` lack them, and their models are fitted with `keyloc evaluate
+   --fit-confidence` on the validation set instead.
 `keyloc demo` predicts through the services; `keyloc train --pool --validation DIR` in-process.
 """
 
@@ -36,6 +42,7 @@ def dataset_records(dataset_dir, estimate: Callable) -> list[dict]:
                 "vis": np.asarray(inst.vis),
                 "R": inst.R,
                 "t": inst.t,
+                "K": np.asarray(fr.K, np.float64),
             }
         )
     return out
@@ -102,8 +109,60 @@ def calibration_from_records(records: list[dict], t: int) -> dict:
     }
 
 
+def records_statistics(
+    records: list[dict], calibration: dict, vertices: np.ndarray, diameter: float
+) -> tuple[list[dict], list[bool]] | None:
+    """(confidence.pose_statistics of each validation pose, ADD < 0.1 d of each) with the covariances rescaled
+    from the scale the NN service applied (est["nn"]["covariance"]["scale"]) to `calibration`'s; frames without
+    a pose are left out. None when the records are not the Predictor's (module doc, step 4)."""
+    from nn_server.uncertainty.calibration import binned_scale
+    from scene_server.convert.pipeline import pose_statistics
+    from scene_server.convert.pose_error import add
+
+    stats, correct = [], []
+    for r in records:
+        est = r["est"]
+        if "confidence" not in est or "keypoints_xyz" not in est or "K" not in r:
+            return None
+        pose = est["pose"]
+        if not est.get("found") or not pose.get("success"):
+            continue  # no pose: refused whatever the parameters
+        old = ((est.get("nn") or {}).get("covariance") or {}).get("scale", 1.0)
+        old = np.broadcast_to(np.asarray(old, np.float64), est["score"].shape)
+        if calibration.get("softmax_bins"):
+            new = np.asarray(binned_scale(est["score"], calibration["softmax_bins"]), np.float64)
+        else:
+            new = np.full(est["score"].shape, float((calibration.get("scales") or {}).get("softmax", 1.0)))
+        cov = est["cov"] * (new / np.maximum(old, 1e-300))[:, None, None]
+        loc = est["confidence"]["localizer_score"]  # the first pass's (the refine pass has none)
+        stats.append(pose_statistics(est["keypoints_xyz"], est["uv"], cov, est["used"], pose, r["K"], loc))
+        R, t = np.asarray(pose["R"], np.float64), np.asarray(pose["t"], np.float64)
+        correct.append(bool(add(R, t, r["R"], r["t"], vertices) < 0.1 * diameter))
+    return stats, correct
+
+
+def confidence_from_records(
+    records: list[dict], calibration: dict, vertices: np.ndarray, diameter: float, false_alarm: float = 0.05
+) -> dict | None:
+    """calibration["pose_confidence"] fitted on validation records (module doc, step 4), or None when the
+    records are not the Predictor's. Raises ValueError when there are too few correct or wrong poses."""
+    from scene_server.convert import confidence as conf
+
+    got = records_statistics(records, calibration, vertices, diameter)
+    if got is None:
+        return None
+    stats, correct = got
+    return conf.fit_pose_confidence(
+        stats,
+        correct,
+        false_alarm,
+        fitted_on=f"validation renders ({len(records)} frames, {len(stats)} poses), ADD < 0.1 d as correct",
+    )
+
+
 def choose_and_calibrate(predict: Callable, t: int, vertices: np.ndarray, diameter: float, log) -> dict:
-    """{"decoder", "refine", "validation", "validation_refine", "calibration"} (module doc)."""
+    """{"decoder", "refine", "validation", "validation_refine", "calibration"} (module doc); the calibration
+    holds "pose_confidence" when it could be fitted."""
     scores = {dec: pck5_and_add(predict(dec, False, 1), vertices, diameter) for dec in DECODERS}
     decoder = max(DECODERS, key=lambda d: scores[d][0])
     with_refine = pck5_and_add(predict(decoder, True, 1), vertices, diameter)
@@ -113,12 +172,26 @@ def choose_and_calibrate(predict: Callable, t: int, vertices: np.ndarray, diamet
         + ", ".join(f"{d}: PCK@5 {s[0]:.3f} ADD {s[1]:.3f}" for d, s in scores.items())
         + f"; {decoder} + refine: ADD {with_refine[1]:.3f} -> decoder {decoder}, refine {'on' if refine else 'off'}"
     )
-    cal = calibration_from_records(predict(decoder, refine, t), t)
+    final = predict(decoder, refine, t)
+    cal = calibration_from_records(final, t)
     b = cal["softmax_bins"]
     log(
         f"calibration: softmax covariances x {', '.join(f'{x:.3g}' for x in b['scales'])} by score bin "
         f"(edges {', '.join(f'{x:.3g}' for x in b['edges'])}) on {cal['n_keypoints']} validation keypoints"
     )
+    try:
+        pc = confidence_from_records(final, cal, vertices, diameter)
+    except ValueError as e:
+        pc = None
+        log(f"pose confidence: not fitted ({e})")
+    if pc is not None:
+        cal["pose_confidence"] = pc
+        det = pc["validation_detection"]
+        log(
+            f"pose confidence: {pc['score']} score on {pc['n_correct']} correct and {pc['n_wrong']} wrong "
+            f"validation poses, threshold {pc['threshold']:.3g}: {pc['validation_false_alarm']:.1%} of the correct "
+            f"flagged, {'-' if det is None else f'{det:.1%}'} of the wrong"
+        )
     return {
         "decoder": decoder,
         "refine": bool(refine),

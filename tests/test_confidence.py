@@ -135,7 +135,9 @@ def test_a_fitted_threshold_holds_its_false_alarm_rate_on_fresh_draws():
     det = np.mean([not C.decide(s, params)["valid"] for s in fresh_w])
     det_chi2 = np.mean([s["p_value"] < params["term_thresholds"]["p_value"] for s in fresh_w])
     print(f"fresh draws: false alarm {fa:.4f}, wrong flagged {det:.3f} (χ² alone at 5 %: {det_chi2:.3f})")
-    assert abs(fa - 0.05) < 0.012  # 40000 draws: binomial sd 0.001; the fit's own spread (1500 correct) ~0.006
+    assert (
+        abs(fa - 0.05) < 0.012
+    )  # 40000 draws: binomial sd 0.001; the fit's own spread (1500 correct) ~0.006
     assert det > det_chi2 + 0.05  # the combination adds to the χ² alone
 
 
@@ -194,6 +196,34 @@ def test_bad_logistic_vectors_name_their_field():
             C.check_params({**params, "logistic": lg})
     with pytest.raises(ValueError, match=r"pose_confidence\.logistic\.bias"):
         C.check_params({**params, "logistic": {**params["logistic"], "bias": None}})
+
+
+def test_validation_records_are_rescaled_to_the_new_calibration_before_the_fit():
+    from clients.two_stage_settings import records_statistics
+    from scene_server.convert.pose_error import model_diameter
+
+    rng = np.random.default_rng(5)
+    records, truth = [], []
+    for i in range(6):
+        xyz, R, t, cov = _scene(rng, 10)
+        uv = _noisy(rng, _project(xyz, R, t), cov)
+        Rp = so3_exp(np.array([0.5, 0.0, 0.0])) @ R if i % 3 == 2 else R  # a third reported at a wrong pose
+        pose = {"success": True, "R": Rp.tolist(), "t": t.tolist(), "inliers": list(range(10))}
+        # the NN service applied a scale 0.5 to raw covariances 4Σ, so it reported 2Σ
+        est = {"found": True, "pose": pose, "uv": uv, "cov": 2.0 * cov, "score": np.full(10, 0.8),
+               "used": np.ones(10, bool), "nn": {"covariance": {"scale": [0.5] * 10}},
+               "confidence": {"localizer_score": 0.9}, "keypoints_xyz": xyz}  # fmt: skip
+        records.append({"est": est, "R": R, "t": t, "K": K})
+        truth.append(C.pose_statistics(xyz, uv, cov, K, Rp, np.asarray(t), np.arange(10), 10, 0.9))
+    # the new calibration scales raw covariances by 0.25 (globally, or in the score bin of 0.8): back to Σ
+    for cal in ({"scales": {"softmax": 0.25}}, {"softmax_bins": {"edges": [0.5], "scales": [1.0, 0.25]}}):
+        diameter = max(model_diameter(r["est"]["keypoints_xyz"]) for r in records)
+        stats, correct = records_statistics(records, cal, records[0]["est"]["keypoints_xyz"], diameter)
+        assert correct == [True, True, False] * 2
+        for s, ref in zip(stats, truth):
+            assert s["chi2"] == pytest.approx(ref["chi2"], rel=1e-9) and s["localizer_score"] == 0.9
+    del records[0]["est"]["keypoints_xyz"]  # the in-process estimates of keyloc train --pool: not fitted here
+    assert records_statistics(records, {}, records[1]["est"]["keypoints_xyz"], 0.1) is None
 
 
 def test_the_predict_result_over_the_sockets_carries_the_stored_confidence(

@@ -17,7 +17,9 @@ Aggregates: mean and median of every pose error over the successful targets, rec
 at the standard thresholds, BOP'19 AR (MSSD, MSPD, and VSD where the dataset has depth), thesis PCK (0.05 of
 the bbox_obj diagonal; in-frame and visible), PCK@c (c = 0..20 px), DREAM's PCK AUC and ADD AUC (keypoint
 and model-point versions, labelled), mean OKS, AP@0.5 over OKS / PCK / IoU (keyloc's reading), and
-precision@s (chi2 and erf variants) with the ideal curves.
+precision@s (chi2 and erf variants) with the ideal curves, and the pose confidence (confidence.py): the rate
+at which wrong poses (ADD(-S) ≥ 0.1 d) are flagged and correct ones kept at the model's threshold, its ROC
+curve over the score threshold, and, for images without the object (`Run.absent`), how many are flagged.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import confidence as conf
 from . import keypoint_error as ke
 from . import pose_error as pe
 from .bop_csv import BopEstimate, write_bop_csv
@@ -65,6 +68,7 @@ class TargetRecord:
     box_pred: np.ndarray | None = None  # the crop box the keypoints came from (x_min, y_min, x_max, y_max)
     found: bool = True  # False: the localiser found no object (no keypoints, no pose)
     localizer_score: float | None = None
+    confidence: dict | None = None  # the predict result's `confidence` (confidence.decide)
 
     @property
     def success(self) -> bool:
@@ -94,6 +98,7 @@ class Run:
     label: str
     config: dict
     records: list[TargetRecord] = field(default_factory=list)
+    absent: list[dict] = field(default_factory=list)  # `confidence` of each image without the object
 
 
 # ---------------------------------------------------------------------------------------------- per target
@@ -132,7 +137,9 @@ def target_metrics(rec: TargetRecord, obj: ObjectModel) -> dict:
         if np.all(np.isfinite(e)) and np.all(np.isfinite(c)):
             det = c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0]
             if det > 0 and c[0, 0] > 0:
-                d2[j] = _f((c[1, 1] * e[0] ** 2 - (c[0, 1] + c[1, 0]) * e[0] * e[1] + c[0, 0] * e[1] ** 2) / det)
+                d2[j] = _f(
+                    (c[1, 1] * e[0] ** 2 - (c[0, 1] + c[1, 0]) * e[0] * e[1] + c[0, 0] * e[1] ** 2) / det
+                )
     out["kp_d2"] = d2
     out["kp_err_mean_px"] = (
         _f(err[inside].mean()) if inside.any() and np.isfinite(err[inside]).all() else None
@@ -179,6 +186,11 @@ def target_metrics(rec: TargetRecord, obj: ObjectModel) -> dict:
     )
     for k in keys:
         out[k] = None
+    out["confidence"] = (
+        None
+        if rec.confidence is None
+        else {k: rec.confidence.get(k) for k in (*conf.STAT_KEYS, "score", "valid", "threshold", "reasons")}
+    )
     if not rec.success:
         return out
     R, t = rec.Rt()
@@ -356,6 +368,75 @@ def pose_aggregates(
     }
 
 
+def pose_correct(rec: TargetRecord, obj: ObjectModel) -> bool:
+    """ADD(-S) < 0.1 d: ADI for symmetric objects, else ADD (BOP's "ad"); False without a pose."""
+    if not rec.success:
+        return False
+    R, t = rec.Rt()
+    f = pe.adi if obj.symmetric else pe.add
+    return bool(pe.bop_correct(f(R, t, rec.R_gt, rec.t_gt, obj.model.pts), obj.model.diameter))
+
+
+def redecide(run: Run, params: dict | None) -> None:
+    """Decide every record's (and absent image's) confidence again with other parameters (after fitting)."""
+    for r in run.records:
+        if r.confidence is not None:
+            r.confidence = conf.decide(conf.stats_of(r.confidence), params, found=r.found)
+    run.absent = [
+        {**conf.decide(conf.stats_of(a), params, found=a.get("found", True)), "found": a.get("found", True)}
+        for a in run.absent
+    ]
+
+
+def confidence_aggregates(run: Run, per_target: list[dict], objects: dict[int, ObjectModel]) -> dict:
+    """The pose confidence over a run (module doc). Correct: a pose with ADD(-S) < 0.1 d; wrong: a pose with
+    ADD(-S) ≥ 0.1 d; no pose: PnP or the localiser found none (always flagged, counted apart). The ROC sweeps
+    the score threshold τ of the rule "flag when below the inlier floor or s < τ" over the poses."""
+    del per_target
+    recs = [r for r in run.records if r.confidence is not None]
+    if not recs:
+        return {"available": False}
+    first = recs[0].confidence
+    with_pose = [r for r in recs if r.success and r.confidence.get("score") is not None]
+    correct = np.array([pose_correct(r, objects[r.obj_id]) for r in with_pose], bool)
+    valid = np.array([bool(r.confidence["valid"]) for r in with_pose], bool)
+    scores = np.array([float(r.confidence["score"]) for r in with_pose], np.float64)
+    # refused whatever the score: under the inlier floor
+    refused = np.array([int(r.confidence["n_inliers"]) < conf.MIN_INLIERS for r in with_pose], bool)
+    n_c, n_w = int(correct.sum()), int((~correct).sum())
+    no_pose = [r for r in recs if not (r.success and r.confidence.get("score") is not None)]
+    out: dict = {
+        "available": True,
+        "fitted": bool(first.get("fitted")),
+        "threshold": first.get("threshold"),
+        "n_correct": n_c,
+        "n_wrong": n_w,
+        "n_no_pose": len(no_pose),
+        "correct_kept": float(valid[correct].mean()) if n_c else None,
+        "false_alarm": float((~valid[correct]).mean()) if n_c else None,
+        "wrong_flagged": float((~valid[~correct]).mean()) if n_w else None,
+        "no_pose_flagged": float(np.mean([not r.confidence["valid"] for r in no_pose])) if no_pose else None,
+        "wrong_or_no_pose_flagged": (
+            float(
+                (np.sum(~valid[~correct]) + sum(not r.confidence["valid"] for r in no_pose))
+                / (n_w + len(no_pose))
+            )
+            if n_w + len(no_pose)
+            else None
+        ),
+    }
+    out["roc"] = conf.roc_curve(scores, correct, refused)
+    if run.absent:
+        found = np.array([bool(a.get("found", True)) for a in run.absent])
+        flagged = np.array([not a["valid"] for a in run.absent])
+        out["absent"] = {
+            "n_images": len(run.absent),
+            "flagged": float(flagged.mean()),
+            "not_found": float((~found).mean()),
+        }
+    return out
+
+
 def bop_estimates(records: list[TargetRecord]) -> list[BopEstimate]:
     return [
         BopEstimate(r.scene_id, r.im_id, r.obj_id, r.bop_score(), r.Rt()[0], r.Rt()[1], r.time_s)
@@ -385,6 +466,7 @@ def aggregate(
     per_target = [target_metrics(r, objects[r.obj_id]) for r in run.records]
     agg = pose_aggregates(run.records, per_target, objects)
     agg["keypoints"] = keypoint_aggregates(run.records)
+    agg["confidence"] = confidence_aggregates(run, per_target, objects)
     agg["bop19"] = bop_ar(run.records, targets, scenes, objects, depth_loader)
     times = [r.time_s for r in run.records if r.time_s >= 0]
     agg["time_s"] = _stats(times)
@@ -513,6 +595,7 @@ def report_markdown(metrics: dict) -> str:
         lines.append(
             f"| {label} (erf radius) | " + " | ".join(_fmt(x, 1, 3) for x in (p["erf"] or [None] * 12)) + " |"
         )
+    lines += _confidence_markdown(runs)
     lines += [
         "",
         "precision@s: the fraction of in-frame GT keypoints whose prediction lies within Mahalanobis distance s of "
@@ -520,11 +603,46 @@ def report_markdown(metrics: dict) -> str:
         "the 68/95/99.7 % figures are one-dimensional. The erf rows use the radius √(χ²₂⁻¹(erf(s/√2))), whose "
         "ideal is erf(s/√2): the paper's figure drawn literally.",
         "",
-        "Plots: pck_at_c.png, precision_at_s.png, add_accuracy.png, contact_sheet.png. Per-target values: "
+        "Plots: pck_at_c.png, precision_at_s.png, add_accuracy.png, confidence_roc.png, contact_sheet.png. "
+        "Per-target values: "
         "metrics.json. BOP results: estimates.csv.",
         "",
     ]
     return "\n".join(lines)
+
+
+def _confidence_markdown(runs: dict) -> list[str]:
+    lines = [
+        "",
+        "## Pose confidence (confidence_roc.png)",
+        "",
+        "| run | fitted | threshold | correct kept | wrong flagged | correct / wrong / no pose | "
+        "wrong or no pose flagged | ROC AUC | wrong flagged at ≤ 5 % false alarm (τ set here) | absent flagged |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, r in runs.items():
+        c = r["aggregate"].get("confidence") or {}
+        if not c.get("available"):
+            continue
+        roc = c["roc"]
+        ab = c.get("absent")
+        lines.append(
+            f"| {label} | {'yes' if c['fitted'] else 'no (χ² test)'} | {_fmt(c['threshold'], 1, 3)} | "
+            f"{_fmt(c['correct_kept'], 1, 3)} | {_fmt(c['wrong_flagged'], 1, 3)} | "
+            f"{c['n_correct']} / {c['n_wrong']} / {c['n_no_pose']} | {_fmt(c['wrong_or_no_pose_flagged'], 1, 3)} | "
+            f"{_fmt(roc['auc'], 1, 3)} | {_fmt(roc['detection_at_5pct'], 1, 3)} | "
+            + ("–" if ab is None else f"{_fmt(ab['flagged'], 1, 3)} of {ab['n_images']}")
+            + " |"
+        )
+    lines += [
+        "",
+        "Correct: ADD(-S) < 0.1 d; wrong: a pose with ADD(-S) ≥ 0.1 d; no pose: PnP or the localiser found none "
+        "(always flagged). `valid` = enough inliers and score ≥ threshold (docs/guide/convert.md, Pose confidence); "
+        "the threshold is the model's, set on validation poses for a 5 % false-alarm rate, unless fitted on this "
+        "set (--fit-confidence; then the figures are in-sample). The ROC sweeps the threshold over the poses; its "
+        "5 % column is the best detection at ≤ 5 % false alarm with τ chosen on this set.",
+    ]
+    return lines
 
 
 def write_plots(out: Path, metrics: dict) -> list[Path]:
@@ -599,6 +717,34 @@ def write_plots(out: Path, metrics: dict) -> list[Path]:
     ax.legend(fontsize=7)
     fig.tight_layout()
     written.append(out / "add_accuracy.png")
+    fig.savefig(written[-1])
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
+    for label, r in runs.items():
+        c = r["aggregate"].get("confidence") or {}
+        if not c.get("available") or not c["roc"]["false_alarm"]:
+            continue
+        roc = c["roc"]
+        line = ax.plot(roc["false_alarm"], roc["detection"], label=f"{label} (AUC {_fmt(roc['auc'], 1, 3)})")[
+            0
+        ]
+        if c["false_alarm"] is not None and c["wrong_flagged"] is not None:
+            ax.plot([c["false_alarm"]], [c["wrong_flagged"]], "o", color=line.get_color(), ms=5)
+    ax.axvline(0.05, color="grey", ls=":", lw=1)
+    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls="--")
+    ax.set(
+        xlabel="correct poses flagged (false alarm)",
+        ylabel="wrong poses flagged (ADD(-S) ≥ 0.1 d)",
+        xlim=(0, 1),
+        ylim=(0, 1.02),
+        title="Pose confidence ROC (dot: the model's threshold)",
+    )
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    written.append(out / "confidence_roc.png")
     fig.savefig(written[-1])
     plt.close(fig)
     return written
