@@ -1,13 +1,13 @@
 """`keyloc symmetry`: declare, check and detect the symmetries of a mesh (scene_server/generate/symmetry.py).
 
-    keyloc symmetry detect MESH [--units m|mm|auto] [--tolerance F] [--accept] [--out DECL.json]
+    keyloc symmetry detect MESH [--units m|mm|auto] [--tolerance F] [--accept] [--out DECL.json] [--overwrite]
     keyloc symmetry check  MESH DECL [--obj-id N] [--units m|mm|auto] [--tolerance F] [--accept] [--out DECL.json]
 
 detect: finds the likely symmetries (continuous axes, n-fold turns about the mesh axes and the principal axes)
 and prints them on stderr, and the proposed declaration (a keyloc.symmetries sidecar) on stdout, so
 `keyloc symmetry detect part.ply > part.symmetries.json` saves it. Nothing is declared until you confirm it:
 --accept writes it (to --out, default the sidecar next to the mesh, part.symmetries.json); without --accept it
-asks on a terminal and writes nothing otherwise.
+asks on a terminal and writes nothing otherwise. An existing file is replaced only with --overwrite.
 
 check: measures how far each transform of a declaration (a sidecar, a keypoint-set file's `symmetries` field, a
 BOP models_info.json with --obj-id or a mesh named obj_XXXXXX, or one models_info entry) moves the surface off
@@ -47,6 +47,7 @@ def add_parser(subparsers) -> None:
     )
     common.add_argument("--accept", action="store_true", help="write the declaration without asking")
     common.add_argument("--out", default=None, help="declaration to write (default MESH's sidecar)")
+    common.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     d = sub.add_parser("detect", parents=[common], help="propose the likely symmetries of a mesh")
     d.set_defaults(func=run_detect)
     c = sub.add_parser("check", parents=[common], help="check a declaration against its mesh")
@@ -78,11 +79,18 @@ def _confirm(question: str) -> bool:
     return sys.stdin.readline().strip().lower() in ("y", "yes")
 
 
-def _save(sidecar: dict, path: Path) -> None:
+def _save(sidecar: dict, path: Path, overwrite: bool) -> bool:
+    if path.exists() and not overwrite:
+        print(
+            f"keyloc symmetry: error: {path} exists; pass --overwrite to replace it, or --out",
+            file=sys.stderr,
+        )
+        return False
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(sidecar, indent=1) + "\n")
     tmp.replace(path)
     print(f"wrote {path}", file=sys.stderr)
+    return True
 
 
 def run_detect(args) -> int:
@@ -112,9 +120,8 @@ def run_detect(args) -> int:
     print(json.dumps(sidecar, indent=1))
     out = Path(args.out) if args.out else sidecar_path(lm.path)
     if args.accept or _confirm(f"declare these symmetries for {lm.path} (write {out})?"):
-        _save(sidecar, out)
-    else:
-        print(f"not declared: check it, then rerun with --accept to write {out}", file=sys.stderr)
+        return 0 if _save(sidecar, out, args.overwrite) else 2
+    print(f"not declared: check it, then rerun with --accept to write {out}", file=sys.stderr)
     return 0
 
 
@@ -150,7 +157,6 @@ def run_check(args) -> int:
         return 2
     print(f"{args.declaration}: all {len(res)} transform(s) map {lm.path} onto itself")
     if args.accept:
-        _save(
-            sidecar_json(with_check(sym, res, lm.diameter, tol), lm), Path(args.out or sidecar_path(lm.path))
-        )
+        sidecar = sidecar_json(with_check(sym, res, lm.diameter, tol), lm)
+        return 0 if _save(sidecar, Path(args.out or sidecar_path(lm.path)), args.overwrite) else 2
     return 0

@@ -356,6 +356,10 @@ def test_cli_detect_accept_then_check(tmp_path, box, capsys):
     lm = load_mesh(mesh, "m")
     found = S.find_declaration(lm)
     assert found is not None and len(found.discrete) == 3
+    assert (
+        main(["symmetry", "detect", str(mesh), "--units", "m", "--accept"]) == 2
+    )  # never overwritten silently
+    assert "--overwrite" in capsys.readouterr().err
     assert main(["symmetry", "check", str(mesh), str(side), "--units", "m"]) == 0
     assert "map" in capsys.readouterr().out
     # a false declaration: exit code 2 and one error line naming the transform and the surface distance

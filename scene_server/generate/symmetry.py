@@ -169,7 +169,7 @@ def _matrix16(R: np.ndarray, t: np.ndarray) -> list[float]:
 
 
 def _vec(v) -> str:
-    return "[" + ", ".join(f"{float(c):.4g}" for c in v) + "]"
+    return "[" + ", ".join(f"{float(c) + 0.0:.4g}" for c in v) + "]"
 
 
 def describe_transform(R: np.ndarray, t: np.ndarray) -> str:
