@@ -40,6 +40,8 @@ NETS = {
             "localizer_hw": [60, 80],
             "keypoint_model": {"name": "cropnet", "stem": 16, "widths": [16, 32, 48], "decoder": 24},
             "localizer_model": {"name": "centernet", "stem": 8, "widths": [12, 24, 32], "decoder": 16},
+            # a minute is too short to hand the localiser's core over: both stages train throughout
+            "localizer_budget_fraction": 1.0,
         },
     },
 }

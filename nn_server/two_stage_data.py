@@ -222,9 +222,10 @@ def produce(stage: str, pool_path: str, config: dict, target_vis: tuple, seed: i
         backdrops = CP.Backdrops(CP.PhotoBank(backgrounds) if backgrounds else None, seed=seed)
         make = sampler.keypoint_arrays if stage == "keypoints" else sampler.localizer_arrays
         rng = np.random.default_rng(seed)
-        while not stop.is_set():
+        parent = os.getppid()
+        while not stop.is_set() and os.getppid() == parent:  # a killed trainer leaves no producer behind
             batch = make(views.sample(rng, batch_size), rng, backdrops)
-            while not stop.is_set():
+            while not stop.is_set() and os.getppid() == parent:
                 try:
                     out.put(batch, timeout=0.2)
                     break

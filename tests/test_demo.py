@@ -1,8 +1,10 @@
-"""`keyloc demo` end to end, short: tiny model, one minute of streamed training, through real services.
+"""`keyloc demo` end to end, short: the tiny preset, a minute of training, through real services.
 
-The demo starts both services itself (as `make demo` does), so this exercises the whole chain: the bundled
-object, the scene service's load_mesh/seed/render/project, streaming into the NN service's trainer, held-out
-renders, calibration, MC-dropout predict, PnP, scoring and the report.
+The demo starts the services itself (as `make demo` does), so this exercises the whole chain: the bundled object,
+the scene services' load_mesh/seed/render_pool, the NN service's two-stage training from the pool, held-out and
+validation renders, the settings and calibration chosen on validation, localiser -> crop -> MC dropout -> PnP,
+scoring and the report. The accuracy checks compare the model with predictors that ignore the image, computed
+here from the files the demo wrote.
 """
 
 from __future__ import annotations
@@ -16,16 +18,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scene_server.camera import project
 from scene_server.control.bop_reader import Dataset
-from scene_server.control.randomize import RandomizationConfig, sample_frame
 
 REPO = Path(__file__).resolve().parents[1]
 ARTEFACTS = (
     "report.md",
     "metrics.json",
     "keypoints.png",
-    "loss.png",
     "contact_sheet.png",
     "pck_at_c.png",
     "precision_at_s.png",
@@ -37,16 +36,26 @@ ARTEFACTS = (
     "evaluation/report.md",
     "evaluation/estimates.csv",
 )
+N_HELDOUT = 30
 
 
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     out = tmp_path_factory.mktemp("demo")
     env = dict(os.environ, KEYLOC_THREADS="1", LP_NUM_THREADS="1", PYOPENGL_PLATFORM="egl")
-    # 1.5 min: the 1-minute runs scored 4-7 of 300 keypoints at PCK@10 (constant: 0), a thin margin
     cmd = [sys.executable, "-m", "clients.cli", "demo", "--net", "tiny", "--minutes", "1.5"]
-    cmd += ["--heldout", "30", "--calib", "12", "--mc", "8", "--out", str(out), "--no-progress"]
-    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=420)
+    cmd += [
+        "--heldout",
+        str(N_HELDOUT),
+        "--validation",
+        "24",
+        "--mc",
+        "8",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, f"demo failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     return out, proc
 
@@ -56,7 +65,7 @@ def test_every_artefact_is_written_and_printed(demo_run):
     for name in ARTEFACTS:
         p = out / name
         assert p.is_file() and p.stat().st_size > 0, f"{name} missing or empty"
-    for name in ARTEFACTS[:11]:
+    for name in ARTEFACTS[:10]:
         assert f"wrote {out / name}" in proc.stdout
     assert f"report: {out / 'report.md'}" in proc.stdout
     assert "PCK@5px visible" in proc.stdout
@@ -66,64 +75,73 @@ def test_metrics_json_parses_and_agrees_with_the_evaluation(demo_run):
     out, _ = demo_run
     m = json.loads((out / "metrics.json").read_text())  # strict JSON: NaN would not parse into a float here
     ev = json.loads((out / "evaluation" / "metrics.json").read_text())
-    assert m["format"] == "keyloc.demo"
+    assert m["format"] == "keyloc.demo" and m["version"] == 2
     agg = next(iter(ev["runs"].values()))["aggregate"]
     assert m["results"]["add_0.1d"] == agg["recall"]["add_0.1d"]
-    assert m["results"]["n_frames"] == 30 == ev["n_targets"]
-    assert m["training"]["frames_sent"] > 0 and m["training"]["steps"] > 0
-    for step in ("services", "seed", "stream", "render_eval", "calibrate", "evaluate", "total"):
+    assert m["results"]["n_frames"] == N_HELDOUT == ev["n_targets"]
+    stages = m["training"]["stages"]
+    assert stages["keypoints"]["step"] > 0 and stages["localizer"]["step"] > 0
+    for step in ("services", "seed", "render", "train", "validate", "evaluate", "total"):
         assert m["timing_s"][step] >= 0
+    assert m["chosen_on_validation"]["decoder"] in ("dark", "local")
 
 
-def _errors_and_gt(out: Path):
-    """Per-keypoint errors of the model (from the evaluation) and the held-out GT (from the dataset)."""
+def _per_keypoint(out: Path):
+    """The model's per-keypoint errors and squared Mahalanobis distances (from the evaluation), with the
+    held-out ground truth (from the dataset)."""
     ev = json.loads((out / "evaluation" / "metrics.json").read_text())
     per = next(iter(ev["runs"].values()))["per_target"]
     ds = Dataset(out / "heldout", "test")
-    err, uv_gt = [], []
+    err, d2, uv, vis = [], [], [], []
     for t in per:
         inst = ds.frame(t["scene_id"], t["im_id"]).instances[0]
         err.append([np.inf if e is None else e for e in t["kp_err_px"]])
-        uv_gt.append(inst.uv)
-    return np.array(err, np.float64), np.array(uv_gt, np.float64)
+        d2.append([np.nan if d is None else d for d in t["kp_d2"]])
+        uv.append(inst.uv)
+        vis.append(inst.vis)
+    return tuple(np.array(x, np.float64) for x in (err, d2, uv, vis))
 
 
-def test_pck10_is_at_least_twice_a_constant_predictor(demo_run):
+def test_the_model_beats_predictors_that_ignore_the_image(demo_run):
     out, _ = demo_run
-    m = json.loads((out / "metrics.json").read_text())
-    tr = m["training"]
-    kp = np.array([k["xyz"] for k in json.loads((out / "keypoints_fps.json").read_text())["keypoints"]])
-    cfg = RandomizationConfig.from_json(tr["randomization"])
-    # the constant predictor, computed here from the training frames' own poses: each keypoint at its mean
-    # in-image location over the frames that were streamed
-    total, count = np.zeros((len(kp), 2)), np.zeros(len(kp))
-    for i in range(tr["frames_sent"]):
-        fp = sample_frame(cfg, tr["seed"], i)
-        uv, z = project(kp, fp.K_array(), *fp.pose())
-        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= cfg.width) & (uv[:, 1] >= 0) & (uv[:, 1] <= cfg.height)
-        total[ok] += uv[ok]
-        count[ok] += 1
-    const = total / np.maximum(count, 1)[:, None]
-    err, uv_gt = _errors_and_gt(out)
-    inside = (
-        (uv_gt[..., 0] >= 0)
-        & (uv_gt[..., 0] <= cfg.width)
-        & (uv_gt[..., 1] >= 0)
-        & (uv_gt[..., 1] <= cfg.height)
-    )
-    pck_model = (err[inside] <= 10).mean()
-    pck_const = (np.linalg.norm(uv_gt - const[None], axis=-1)[inside] <= 10).mean()
-    assert pck_model == pytest.approx(m["results"]["pck10_inframe"])
-    assert pck_const == pytest.approx(m["results"]["pck10_constant_inframe"])
-    assert pck_model >= 2 * pck_const and pck_model > 0, (pck_model, pck_const)
+    from scene_server.control.pool_format import Pool
+
+    err, _, uv_gt, vis = _per_keypoint(out)
+    inframe = vis != 0
+    pool = Pool(out / "pool")
+    pool_uv = np.array([pool.record(i)["uv"] for i in range(len(pool))])
+    pool_in = np.array([np.asarray(pool.record(i)["vis"]) != 0 for i in range(len(pool))])
+    const = (pool_uv * pool_in[..., None]).sum(0) / np.maximum(pool_in.sum(0), 1)[:, None]
+    pck = {
+        "model": float((err[inframe] <= 10).mean()),
+        "constant": float((np.linalg.norm(uv_gt - const, axis=-1)[inframe] <= 10).mean()),
+        # each frame given another frame's ground truth: right where objects usually are, wrong about this one
+        "shuffled": float((np.linalg.norm(np.roll(uv_gt, 1, axis=0) - uv_gt, axis=-1)[inframe] <= 10).mean()),
+    }
+    print(f"PCK@10 {pck}")
+    m = json.loads((out / "metrics.json").read_text())["results"]
+    assert pck["model"] == pytest.approx(m["pck10_inframe"])
+    assert pck["constant"] == pytest.approx(m["pck10_constant_inframe"])
+    assert pck["shuffled"] == pytest.approx(m["pck10_shuffled_inframe"])
+    # measured on the 2-core machine: model about 0.5 after 1.5 min; constant and shuffled under 0.02
+    assert pck["model"] >= 0.2, pck
+    assert pck["model"] >= 5 * max(pck["constant"], pck["shuffled"], 0.01), pck
 
 
-def test_calibrated_coverage_at_two_sigma_is_plausible(demo_run):
+def test_calibrated_coverage_is_near_the_gaussian_ideal_at_one_and_two_sigma(demo_run):
     out, _ = demo_run
+    _, d2, _, vis = _per_keypoint(out)
+    found = (vis != 0) & np.isfinite(d2)
+    assert found.sum() >= 100
+    cov = {s: float((d2[found] <= s * s).mean()) for s in (1.0, 2.0)}
+    ideal = {s: 1 - np.exp(-0.5 * s * s) for s in (1.0, 2.0)}  # 0.393, 0.865
+    print(f"coverage {cov}, ideal {ideal}")
+    # an infinitely wide covariance covers everything (1.0, 1.0), a zero one nothing (0, 0): both fail here.
+    # The calibration matches s = 1; beyond it a network's errors have heavier tails than a Gaussian (measured
+    # with the tiny preset: 0.39 at s = 1, 0.70 at s = 2)
+    assert abs(cov[1.0] - ideal[1.0]) <= 0.2, cov
+    assert 0.55 <= cov[2.0] <= 0.95, cov
     m = json.loads((out / "metrics.json").read_text())
-    ev = json.loads((out / "evaluation" / "metrics.json").read_text())
-    ps = next(iter(ev["runs"].values()))["aggregate"]["keypoints"]["precision_at_s"]
-    cov2 = ps["chi2"][ps["s"].index(2.0)]
-    assert cov2 == m["results"]["coverage_s2"]
-    assert 0.5 <= cov2 <= 1.0
-    assert m["calibration"]["scale"] > 0 and m["calibration"]["n_keypoints"] > 0
+    assert m["results"]["coverage_inframe"][0] == pytest.approx(cov[1.0])
+    cal = m["chosen_on_validation"]["calibration"]
+    assert cal["n_keypoints"] > 0 and all(k > 0 for k in cal["softmax_bins"]["scales"])
