@@ -373,3 +373,46 @@ def test_cli_detect_accept_then_check(tmp_path, box, capsys):
     trimesh.creation.box(extents=(0.07, 0.05, 0.03)).export(other)
     assert main(["symmetry", "check", str(other), str(side), "--units", "m"]) == 2
     assert "another mesh file" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------ over the socket
+
+
+def test_render_pool_over_the_socket_follows_the_sidecar_and_names_a_bad_declaration(
+    tmp_path, box, scene_service
+):
+    from protocol.client import Client, RemoteError
+    from scene_server.control.randomize import RandomizationConfig
+
+    mesh = tmp_path / "part.ply"
+    box.export(mesh)
+    cfg = RandomizationConfig(
+        width=320,
+        height=240,
+        fx=300.0,
+        fy=300.0,
+        cx=159.5,
+        cy=119.5,
+        distance_range_m=(0.3, 0.4),
+        rotation_mode="so3",
+    ).to_json()
+    with Client(scene_service, timeout_s=120) as c:
+        mid = c.call("load_mesh", {"path": str(mesh), "units": "m"})[0]["mesh_id"]
+        ks = c.call("seed", {"mesh_id": mid, "method": "random", "n": 4, "seed": 1})[0]["keypoints"]
+        args = {"mesh_id": mid, "keypoints": ks, "config": cfg, "seed": 3, "start": 0, "stop": 4}
+        plain = c.call("render_pool", args)[0]["views"]
+        (tmp_path / "part.symmetries.json").write_text(json.dumps(_decl(*HALF_TURNS)))
+        c.call("load_mesh", {"path": str(mesh), "units": "m"})
+        declared = c.call("render_pool", args)[0]["views"]
+        explicit_none = c.call("render_pool", {**args, "symmetries": None})[0]["views"]
+        with pytest.raises(RemoteError) as e:
+            c.call("render_pool", {**args, "symmetries": {"units": "m", "symmetries_discrete": [[1, 2, 3]]}})
+        assert e.value.field == "symmetries"
+        assert c.call("ping", {})[0]  # the service keeps serving
+    assert explicit_none == plain
+    for a, b in zip(plain, declared):
+        # independently: the member of {R, R H} with the largest trace
+        R = np.asarray(a["R"], np.float64)
+        expect = max([R, *(R @ H for H in HALF_TURNS)], key=np.trace)
+        assert np.allclose(b["R"], expect, atol=1e-9)
+    assert sum(not np.allclose(a["uv"], b["uv"], atol=1e-3) for a, b in zip(plain, declared)) >= 2

@@ -130,8 +130,10 @@ class JobRenderer:
         self.kp = ks.xyz
         if self.kind == "view":
             from scene_server.control.pool import ViewRenderer
+            from scene_server.generate.symmetry import find_declaration
 
-            self.vr = ViewRenderer(lm.mesh, ks.xyz, self.config, self.seed)
+            # a declared symmetry (the sidecar next to the mesh) relabels every view, as render_pool does
+            self.vr = ViewRenderer(lm.mesh, ks.xyz, self.config, self.seed, symmetries=find_declaration(lm))
             self.renderer = None
         else:
             from scene_server.render import Renderer

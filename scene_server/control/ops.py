@@ -49,6 +49,30 @@ def randomization_arg(args: dict, mesh, field: str = "config"):
         raise OpError("bad_request", f"{field}: {e}", field) from None
 
 
+def symmetries_arg(args: dict, lm, field: str = "symmetries"):
+    """The symmetries the view labels follow (docs/formats.md, the keyloc.symmetries declaration): the request's
+    `symmetries` (a declaration object; null: none) if given, else the sidecar next to the mesh on this
+    service's disk (scene_server.generate.symmetry.find_declaration), else None."""
+    from scene_server.generate.symmetry import (
+        SymmetryError,
+        as_symmetries,
+        find_declaration,
+        parse_declaration,
+    )
+
+    try:
+        if field in args:
+            d = args[field]
+            if d is not None and not isinstance(d, dict):
+                raise OpError(
+                    "bad_request", f"{field}: must be a keyloc.symmetries declaration or null", field
+                )
+            return None if d is None else as_symmetries(parse_declaration(d, where=field))
+        return find_declaration(lm)
+    except (SymmetryError, ValueError, TypeError) as e:
+        raise OpError("bad_request", f"{field}: {e}", field) from None
+
+
 class ControlOps:
     def __init__(self, state: SceneState) -> None:
         self.state = state
@@ -64,18 +88,20 @@ class ControlOps:
             )
         return lm
 
-    def _view_renderer(self, lm, ks, cfg, seed: int):
-        """One cached ViewRenderer per (mesh, keypoints, randomization, seed): the GL context is kept."""
+    def _view_renderer(self, lm, ks, cfg, seed: int, sym=None):
+        """One cached ViewRenderer per (mesh, keypoints, randomization, seed, symmetries): the GL context is
+        kept."""
         from scene_server.control.pool import ViewRenderer
 
-        key = (lm.sha256, ks.sha256, json.dumps(cfg.to_json(), sort_keys=True), int(seed))
+        sym_key = None if sym is None else json.dumps(sym.transforms_json(), sort_keys=True)
+        key = (lm.sha256, ks.sha256, json.dumps(cfg.to_json(), sort_keys=True), int(seed), sym_key)
         with self._vr_lock:
             cur = self.state.extras.get(VIEW_RENDERER_KEY)
             if cur is not None and cur[0] == key:
                 return cur[1]
             if cur is not None:
                 cur[1].close()
-            vr = ViewRenderer(lm.mesh, ks.xyz, cfg, seed)
+            vr = ViewRenderer(lm.mesh, ks.xyz, cfg, seed, symmetries=sym)
             self.state.extras[VIEW_RENDERER_KEY] = (key, vr)
             return vr
 
@@ -89,7 +115,8 @@ class ControlOps:
         ks = keypoint_set_arg(args, lm)
         cfg = randomization_arg(args, lm.mesh)
         seed = V.get_int(args, "seed", 0, lo=0)
-        vr = self._view_renderer(lm, ks, cfg, seed)
+        sym = symmetries_arg(args, lm)
+        vr = self._view_renderer(lm, ks, cfg, seed, sym)
         out = args.get("out")
         if out is None:
             start = V.get_int(args, "start", lo=0)
@@ -117,7 +144,14 @@ class ControlOps:
             and all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < total for s in shards)
         ):
             raise OpError("bad_request", f"shards: must be a list of shard numbers 0..{total - 1}", "shards")
-        spec = PoolSpec(lm.sha256, lm.units_chosen, ks.sha256, cfg.to_json(), seed)
+        spec = PoolSpec(
+            lm.sha256,
+            lm.units_chosen,
+            ks.sha256,
+            cfg.to_json(),
+            seed,
+            None if sym is None else sym.transforms_json(),
+        )
         kp_json = ks.to_json()
         try:
             write_manifest(out, pool_manifest(spec, n_views, lm, kp_json, keyloc_version()), kp_json)
