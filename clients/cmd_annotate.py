@@ -1,6 +1,6 @@
 """`keyloc annotate`: the web annotation form. Click keypoints on rendered views of a mesh, save a keypoint set.
 
-    keyloc annotate --mesh M --out kp.json [--port 8765] [--host 127.0.0.1] [--scene EP] [--units auto|m|mm]
+    keyloc annotate --mesh M --out kp.json [--port 8765] [--host 127.0.0.1] [--scene EP] [--units auto|m|mm] [--force]
                     [--no-browser]
 
 Without --scene, a scene server is started on loopback for the session and stopped at exit. Page paths (load,
@@ -41,6 +41,11 @@ def add_parser(subparsers) -> None:
         "--units", choices=("auto", "m", "mm"), default="auto", help="mesh file units (default auto)"
     )
     p.add_argument("--no-browser", action="store_true", help="do not open a web browser")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="accept a mesh whose size is implausible for its --units (1 mm - 20 m; almost always wrong units)",
+    )
     p.set_defaults(func=run)
 
 
@@ -65,6 +70,7 @@ def run(args) -> int:
                 out_arg=args.out,
                 root=root,
                 units=args.units,
+                force=args.force,
             )
             print(
                 f"annotate: scene server {scene_ep}"

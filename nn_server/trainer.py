@@ -135,7 +135,7 @@ class Sample:
 
     image: np.ndarray  # uint8 HxWx3 RGB
     uv: np.ndarray  # float64 [K, 2]
-    vis: np.ndarray  # int [K], CONTRACTS vis codes
+    vis: np.ndarray  # int [K], the visibility codes of docs/formats.md
     prior_uv: np.ndarray | None = None  # float64 [K, 2]
     prior_valid: np.ndarray | None = None  # bool [K]
     box: np.ndarray | None = None  # (x0, y0, x1, y1) object box, image px (crop mode)

@@ -148,3 +148,13 @@ def test_annotate_with_force_loads_the_implausible_size(scene_service, millimetr
         assert s.mesh is not None and s.mesh_error is None and s.mesh["units"] == "m"
     finally:
         s.close()
+
+
+def test_keyloc_annotate_takes_force_like_seed_and_generate():
+    from clients.cli import build_parser
+
+    ns = build_parser().parse_args(
+        ["annotate", "--mesh", "m.ply", "--out", "kp.json", "--units", "m", "--force"]
+    )
+    assert ns.force is True
+    assert build_parser().parse_args(["annotate", "--mesh", "m.ply", "--out", "kp.json"]).force is False
