@@ -1,4 +1,4 @@
-"""Compositing on the training side: ms of one core per 128x128 keypoint-stage crop (a pool view decoded from
+"""Compositing on the training side: ms of one core per keypoint-stage crop (96x96 by default) (a pool view decoded from
 its PNG, background, distractors, occluders, camera effects) against rendering that crop's full frame, and the
 trainer's data-wait fraction with its producer thread (goals: <= 2 ms per crop; data wait <= 5 %).
 
@@ -86,7 +86,7 @@ def main() -> None:
     ms_render = 1e3 * (time.perf_counter() - t0) / n_render
     r.close()
     emit(
-        "composite: one 128x128 crop from a pool view (PNG decode included) vs rendering its full frame",
+        "composite: one keypoint-stage crop from a pool view (PNG decode included) vs rendering its full frame",
         round(ms_crop, 3),
         round(ms_render, 2),
         "ms",

@@ -2,7 +2,7 @@
 what `keyloc predict --runtime onnx` runs per image) against the torch path in the same process
 (TwoStage.predict + the same two-stage solve_pnp: RANSAC over epnp_iterative at 5 px, then LM).
 
-Both run the default two-stage model (CropNet on a 128x128 crop, CentreNet on 160x120) with untrained weights
+Both run the default two-stage model (CropNet on a 96x96 crop, CentreNet on 160x120) with untrained weights
 (timing does not depend on them; min_score 0 so that the keypoint stage always runs), 8 keypoints, on a 640x480
 image, one thread each (KEYLOC_THREADS=1), fp32. Pairs are interleaved (the order alternating round by round) and
 the reported ratio is the median over pairs of onnx / torch latency (< 1: onnxruntime is faster).

@@ -3,7 +3,7 @@ the training thread, as on the NN service) against a bare PyTorch loop on the sa
 batches, in the same run (goal >= 0.95); and its GFLOP/s against a dense matmul peak at the same thread count.
 
 - keyloc: nn_server.two_stage.StageLoop over a pool on disk (composites made on the fly), the default CropNet,
-  batch 16, 128x128, AdamW, one torch thread, fp32 channels_last (this CPU has no native bf16).
+  batch 16, 96x96 (the default crop), AdamW, one torch thread, fp32 channels_last (this CPU has no native bf16).
 - baseline: the same Trainer's model and optimiser in a plain loop over 8 pre-made batches (no data work, no
   schedule, no clipping): forward, loss, backward, step.
 - GFLOP/s: 3 x the forward FLOPs (torch.utils.flop_counter) x batch x steps/s; the peak is torch.mm of 2048x2048
