@@ -310,6 +310,7 @@ def run(args) -> int:
                         min_score=args.min_score,
                         cov_method=cov_method,
                         refine=args.refine,
+                        confidence=False if args.fit_confidence else None,  # refitted: stored ones ignored
                     )
                     with Predictor(scene_ep, nn_ep, model_path, keypoints, config) as predictor:
                         run_specs = specs or [predictor.config.pnp]

@@ -57,9 +57,18 @@ def test_chi2_of_a_known_residual_is_the_mahalanobis_sum_by_hand():
     assert C.chi2_z(0.5) == pytest.approx(0.0, abs=1e-12) and C.chi2_z(norm.sf(2.0)) == pytest.approx(2.0)
 
 
-def test_p_values_at_the_weighted_minimum_are_uniform_under_the_gaussian_model():
+def test_p_values_at_the_weighted_minimum_are_uniform_and_the_spread_predicts_the_error():
     rng = np.random.default_rng(7)
-    n, p, p_wrong_dof, p_at_truth, p_no_inverse, p_identity = 8, [], [], [], [], []
+    n, p, p_wrong_dof, p_at_truth, p_no_inverse, p_identity, sq_actual, sq_pred = (
+        8,
+        [],
+        [],
+        [],
+        [],
+        [],
+        [],
+        [],
+    )
     for _ in range(300):
         xyz, R, t, cov = _scene(rng, n)
         uv = _noisy(rng, _project(xyz, R, t), cov)
@@ -73,12 +82,19 @@ def test_p_values_at_the_weighted_minimum_are_uniform_under_the_gaussian_model()
         e = uv - _project(xyz, Rm, tm)
         p_no_inverse.append(chi2_dist.sf(np.einsum("ni,nij,nj->", e, cov, e), 2 * n - 6))
         p_identity.append(chi2_dist.sf(np.sum(e * e), 2 * n - 6))
+        # the predicted spread against the actual displacement of the keypoints at the weighted pose
+        d = np.linalg.norm(xyz[:, None] - xyz[None], axis=2).max()
+        sq_actual.append(np.mean(np.sum((xyz @ Rm.T + tm - (xyz @ R.T + t)) ** 2, axis=1)) / d**2)
+        sq_pred.append(s["pose_spread"] ** 2)
     ks = kstest(p, "uniform")
     print(f"KS p: right {ks.pvalue:.3f}, dof 2n {kstest(p_wrong_dof, 'uniform').pvalue:.2g}, "
           f"at the true pose {kstest(p_at_truth, 'uniform').pvalue:.2g}, "
           f"Σ for Σ⁻¹ {kstest(p_no_inverse, 'uniform').pvalue:.2g}, "
           f"Σ ignored {kstest(p_identity, 'uniform').pvalue:.2g}")  # fmt: skip
     assert ks.pvalue > 0.01
+    ratio = np.mean(sq_actual) / np.mean(sq_pred)
+    print(f"mean squared keypoint displacement / predicted spread²: {ratio:.3f}")
+    assert 0.8 < ratio < 1.25  # 300 draws: ~5 % sampling error
     # the same draws reject each broken statistic
     for broken in (p_wrong_dof, p_at_truth, p_no_inverse, p_identity):
         assert kstest(broken, "uniform").pvalue < 1e-4
@@ -102,18 +118,21 @@ def test_keypoints_that_do_not_fit_one_pose_are_flagged_and_consistent_ones_kept
 
 
 def _features(rng, n, correct):
-    """Synthetic validation statistics: correct poses have z ~ N(0, 1), many inliers and a high localiser score;
-    wrong ones larger z, fewer inliers, lower scores. 2 % of the correct fall under the inlier floor."""
+    """Synthetic validation statistics: correct poses have z ~ N(0, 1), many inliers, a high localiser score and
+    a small pose spread; wrong ones larger z, fewer inliers, lower scores, larger spreads. 2 % of the correct
+    fall under the inlier floor."""
     if correct:
         z, frac, loc = rng.normal(0, 1, n), rng.beta(18, 2, n), rng.beta(8, 2, n)
+        spread = np.exp(rng.normal(np.log(0.03), 0.4, n))
         n_inl = np.where(rng.uniform(size=n) < 0.02, 4, 12)
     else:
         z, frac, loc = rng.normal(2.5, 1.5, n), rng.beta(6, 4, n), rng.beta(3, 3, n)
+        spread = np.exp(rng.normal(np.log(0.06), 0.6, n))
         n_inl = np.full(n, 8)
     return [
         {"chi2": 1.0, "dof": 2 * int(k) - 6, "p_value": float(ndtr(-zz)), "n_inliers": int(k),
-         "inlier_fraction": float(f), "localizer_score": float(s)}
-        for zz, f, s, k in zip(z, frac, loc, n_inl)
+         "inlier_fraction": float(f), "localizer_score": float(s), "pose_spread": float(sp)}
+        for zz, f, s, sp, k in zip(z, frac, loc, spread, n_inl)
     ]  # fmt: skip
 
 
@@ -129,7 +148,8 @@ def test_a_fitted_threshold_holds_its_false_alarm_rate_on_fresh_draws():
     assert params["score"] == "logistic" and params["fitted_on"] == "synthetic"
     assert params["validation_false_alarm"] == pytest.approx(0.05, abs=1.0 / 1500)
     w = params["logistic"]["weights"]
-    assert w[0] < 0 < w[1] and w[2] > 0  # larger z: less likely correct; more inliers, higher score: more
+    # larger z or spread: less likely correct; more inliers, a higher localiser score: more
+    assert w[0] < 0 and w[1] > 0 and w[2] > 0 and w[3] < 0
     fresh_c, fresh_w = _features(rng, 40000, True), _features(rng, 5000, False)
     fa = np.mean([not C.decide(s, params)["valid"] for s in fresh_c])
     det = np.mean([not C.decide(s, params)["valid"] for s in fresh_w])
@@ -139,6 +159,12 @@ def test_a_fitted_threshold_holds_its_false_alarm_rate_on_fresh_draws():
         abs(fa - 0.05) < 0.012
     )  # 40000 draws: binomial sd 0.001; the fit's own spread (1500 correct) ~0.006
     assert det > det_chi2 + 0.05  # the combination adds to the χ² alone
+    # with a handful of wrong poses no weights are fitted: the spread alone, its threshold on the correct poses
+    few = C.check_params(C.fit_pose_confidence(stats[:1500] + stats[1500:1505], y[:1505], 0.05))
+    assert few["score"] == "pose_spread" and few["logistic"] is None
+    fa_few = np.mean([not C.decide(s, few)["valid"] for s in fresh_c])
+    print(f"spread score: false alarm {fa_few:.4f}")
+    assert abs(fa_few - 0.05) < 0.012
 
 
 def test_the_roc_curve_by_hand():
@@ -166,7 +192,7 @@ def _params():
     "change, field",
     [
         ({"format": "other"}, "pose_confidence.format"),
-        ({"version": 2}, "pose_confidence.version"),
+        ({"version": 1}, "pose_confidence.version"),
         ({"features": ["chi2_z"]}, "pose_confidence.features"),
         ({"score": "median"}, "pose_confidence.score"),
         ({"threshold": "high"}, "pose_confidence.threshold"),

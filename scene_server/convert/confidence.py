@@ -1,7 +1,7 @@
 """Pose confidence: does a pose agree with the keypoints and their covariances, and should it be trusted?
 
-Plain functions over numpy arrays, one statistic each; `pose_confidence` puts them together into the
-`confidence` object of the predict result (docs/formats.md section 6, docs/guide/convert.md "Pose confidence").
+Plain functions over numpy arrays, one statistic each; `decide` puts them together into the `confidence` object
+of the predict result (docs/formats.md section 6, docs/guide/convert.md "Pose confidence").
 
 The statistics, for the n inlier keypoints of a pose (model points xᵢ, detections uvᵢ with 2x2 covariances Σᵢ):
 
@@ -16,36 +16,48 @@ The statistics, for the n inlier keypoints of a pose (model points xᵢ, detecti
   covariances, i.e. the keypoints do not fit one rigid pose as well as the network claims.
 - `inlier_fraction`: n_inliers / n_used, the share of the keypoints given to PnP that RANSAC kept.
 - the localiser score: the peak score (0..1) of the two-stage localiser's first pass, as the NN service gives it.
+- `pose_spread`: how far the pose is expected to be off, from the same inliers and covariances: the RMS over the
+  keypoints of the camera-frame displacement δx = −[R·x]×·δθ + δt predicted by the first-order pose
+  covariance cov6 = (J_wᵀJ_w)⁻¹ at the weighted minimum (refine.pose_covariance), divided by the keypoint set's
+  diameter. A pose that is consistent with its keypoints can still be off by more than the 0.1 d of ADD when
+  they are few, close together or uncertain; the χ² cannot see that, the spread can.
 
 RANSAC (5 px) drops the keypoints that do not fit, so the χ² of the inliers is truncated and its p-value is
-nominal only; a wrong pose can also fit a few keypoints well. The three are therefore combined, and the
-threshold is set on data:
+nominal only; a wrong pose can also fit a few keypoints well, and most wrong poses of a trained model are near
+misses (ADD just above 0.1 d) that fit their keypoints. The terms are therefore combined, and the threshold is
+set on data:
 
-- `features`: f = (z, inlier_fraction, localizer_score) with z = Φ⁻¹(1 − p) the p-value as a standard-normal
-  score (clipped to [−Z_CLIP, Z_CLIP]; ≈ N(0, 1) under the model, large when the residuals are too large). A
-  missing localiser score (single-stage models) is taken as 1.
-- `combined_score`: a logistic combination s = σ(b + Σₖ wₖ·(fₖ − μₖ)/σₖ) in (0, 1), read as P(correct pose |
-  f) on the validation distribution. `fit_pose_confidence` fits (w, b) by L2-regularised logistic regression
-  (Newton's method) on validation poses labelled correct (ADD(-S) < 0.1 d) or wrong, and the threshold τ as the
-  score below which at most `false_alarm` (default 5 %) of the correct validation poses fall.
+- `features`: f = (z, inlier_fraction, localizer_score, log pose_spread) with z = Φ⁻¹(1 − p) the p-value as a
+  standard-normal score (clipped to [−Z_CLIP, Z_CLIP]; ≈ N(0, 1) under the model, large when the residuals
+  are too large). A missing localiser score (single-stage models) is taken as 1.
+- the score s, one of two kinds ("score" in the parameters):
+  - "logistic": s = σ(b + Σₖ wₖ·(fₖ − μₖ)/σₖ) in (0, 1), read as P(correct pose | f) on the validation
+    distribution; `fit_pose_confidence` fits (w, b) by L2-regularised logistic regression (Newton's method)
+    on validation poses labelled correct (ADD(-S) < 0.1 d) or wrong. Used when the validation set has at least
+    MIN_WRONG_FOR_LOGISTIC wrong poses: weights fitted on a handful of failures do not carry over.
+  - "pose_spread": s = exp(−½·(pose_spread / 0.1)²), the spread alone (the best single term on the demo's
+    renders, docs/guide/convert.md), which needs no wrong poses to fit: only its threshold is set on data.
+- the threshold τ: the score below which at most `false_alarm` (default 5 %) of the correct validation poses
+  fall (`false_alarm_threshold`).
 - `decide`: valid = found ∧ pose.success ∧ n_inliers ≥ MIN_INLIERS ∧ s ≥ τ. Its `reasons` name what
   failed: the localiser's not-found reply, no PnP pose, too few inliers, and each term that is worse than the
   same false-alarm quantile of that term alone on the correct validation poses ("residuals inconsistent with
-  the covariances", "few inliers", "weak localiser score"); "combined score below the threshold" when no
-  single term is.
+  the covariances", "few inliers", "weak localiser score", "pose uncertain"); "score below the threshold" when
+  no single term is.
 
 Without fitted parameters (a model without calibration["pose_confidence"]) the score is the χ² p-value itself
 and τ = `false_alarm`: the plain χ² test at that level, which holds it only if the covariances are calibrated
-and RANSAC dropped no correct keypoint. With fewer than MIN_WRONG_FOR_LOGISTIC wrong validation poses to fit
-a combination on, the fitted score is the p-value too ("score": "p_value"), with τ set on the data.
+and RANSAC dropped no correct keypoint.
 
 The logistic is fitted on the poses that pass the inlier floor only (below it a pose is refused whatever its
 score; with 2n − 6 ≤ 4 dof its χ² says little), and τ counts the correct poses that the floor refuses against
 the false-alarm budget. A pose whose χ² cannot be computed (a covariance not finite and positive definite)
-has p_value None and z = 0 (no evidence either way).
+has p_value and pose_spread None, z = 0 (no evidence either way) and log pose_spread = 0 (a spread of one
+diameter: not trusted).
 
 The fitted parameters are a small JSON dict (`fit_pose_confidence`'s return value), stored in the checkpoint's
-calibration dict under "pose_confidence" (`keyloc evaluate --fit-confidence` on a validation set writes it).
+calibration dict under "pose_confidence" (`keyloc evaluate --fit-confidence` on a validation set writes it;
+the two-stage validation of `keyloc demo` fits it too, clients/two_stage_settings.py).
 """
 
 from __future__ import annotations
@@ -56,19 +68,22 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.special import chdtrc, expit, ndtri
 
-from .refine import project_with_jacobian, refine_weighted, whitening_factors
+from .refine import pose_covariance, project_with_jacobian, refine_weighted, skew, whitening_factors
 
 FORMAT = "keyloc.pose_confidence"
-VERSION = 1
+VERSION = 2  # 2: the pose spread joined the features
 DEFAULT_FALSE_ALARM = 0.05
 # EPnP and RANSAC need 4 points, and 4 give only 2 residual degrees of freedom: a wrong pose fits 4 points of
 # anything. 5 inliers (4 dof) is the least that the χ² can say something about.
 MIN_INLIERS = 5
 Z_CLIP = 10.0  # |z| beyond 10 (p < 1e-23) carries no more information and would dominate a logistic fit
-FEATURES = ("chi2_z", "inlier_fraction", "localizer_score")
-DEFAULT_L2 = 1.0  # ridge on the standardised weights: ~100 validation poses, 3 features
-SCORES = ("logistic", "p_value")
-MIN_WRONG_FOR_LOGISTIC = 3  # fewer wrong validation poses: the p-value alone, its threshold set on the data
+FEATURES = ("chi2_z", "inlier_fraction", "localizer_score", "log_pose_spread")
+DEFAULT_L2 = 1.0  # ridge on the standardised weights: ~100 validation poses, 4 features
+SCORES = ("logistic", "pose_spread")
+# fewer wrong validation poses than this: the pose spread alone, its threshold set on the correct poses
+MIN_WRONG_FOR_LOGISTIC = 10
+SPREAD_SCALE = 0.1  # the "pose_spread" score exp(−½·(spread / 0.1)²): 0.61 at a spread of 0.1 of the diameter
+SPREAD_CLIP = (1e-6, 1.0)
 
 
 # ---------------------------------------------------------------------------------------------- statistics
@@ -133,11 +148,32 @@ def inlier_fraction(n_inliers: int, n_used: int) -> float:
 # ---------------------------------------------------------------------------------------------- combination
 
 
-def features(chi2_z_value: float, inlier_frac: float, localizer_score: float | None) -> np.ndarray:
-    """The combined score's inputs f = (z, inlier fraction, localiser score), in FEATURES order; a missing
-    localiser score (a single-stage model) is 1."""
+def pose_spread(xyz_all: np.ndarray, R: np.ndarray, cov6: np.ndarray | None) -> float | None:
+    """The RMS over the keypoints xyz_all [K, 3] (m) of the camera-frame displacement δx = −[R·x]×·δθ + δt that
+    the pose covariance cov6 (ordered δθ, δt; refine.py) predicts, divided by the set's diameter (the largest
+    distance between two keypoints): sqrt(mean_k tr(J_k·cov6·J_kᵀ)) / diameter. None without cov6."""
+    if cov6 is None:
+        return None
+    xyz_all = np.asarray(xyz_all, np.float64).reshape(-1, 3)
+    d = np.linalg.norm(xyz_all[:, None, :] - xyz_all[None, :, :], axis=2).max() if len(xyz_all) > 1 else 0.0
+    if not d > 0:
+        return None
+    Rx = xyz_all @ np.asarray(R, np.float64).T
+    J = np.concatenate(
+        [-np.stack([skew(a) for a in Rx]), np.broadcast_to(np.eye(3), (len(Rx), 3, 3))], axis=2
+    )
+    tr = np.einsum("kij,jl,kil->", J, np.asarray(cov6, np.float64), J) / len(Rx)
+    return float(math.sqrt(max(tr, 0.0)) / d) if math.isfinite(tr) else None
+
+
+def features(
+    chi2_z_value: float, inlier_frac: float, localizer_score: float | None, spread: float | None = None
+) -> np.ndarray:
+    """The combined score's inputs f = (z, inlier fraction, localiser score, log pose spread), in FEATURES
+    order; a missing localiser score (a single-stage model) is 1, a missing spread 1 diameter (log 0)."""
     loc = 1.0 if localizer_score is None else float(localizer_score)
-    return np.array([chi2_z_value, inlier_frac, loc], np.float64)
+    sp = 1.0 if spread is None else float(np.clip(spread, *SPREAD_CLIP))
+    return np.array([chi2_z_value, inlier_frac, loc, math.log(sp)], np.float64)
 
 
 def combined_score(f: np.ndarray, params: dict) -> float:
@@ -147,12 +183,21 @@ def combined_score(f: np.ndarray, params: dict) -> float:
     return float(expit(float(lg["bias"]) + float(np.dot(np.asarray(lg["weights"]), x))))
 
 
+def spread_score(spread: float | None) -> float:
+    """exp(−½·(spread / SPREAD_SCALE)²): 1 for a pose predicted exact, 0 without a spread."""
+    if spread is None:
+        return 0.0
+    return float(math.exp(-0.5 * (float(spread) / SPREAD_SCALE) ** 2))
+
+
 def score_of(stats: dict, params: dict | None) -> float:
-    """The score that `decide` compares with the threshold: the fitted logistic combination, or the χ²
-    p-value (unfitted parameters, or "score": "p_value"); 1 when there is no χ² test."""
-    if params is not None and params.get("score", "logistic") == "logistic":
+    """The score that `decide` compares with the threshold: the fitted logistic combination or the spread
+    score (params["score"]), or without parameters the χ² p-value (1 when there is no χ² test)."""
+    if params is None:
+        return 1.0 if stats["p_value"] is None else float(stats["p_value"])
+    if params.get("score", "logistic") == "logistic":
         return combined_score(_features_of(stats), params)
-    return 1.0 if stats["p_value"] is None else float(stats["p_value"])
+    return spread_score(stats.get("pose_spread"))
 
 
 def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = DEFAULT_L2, iterations: int = 50) -> dict:
@@ -208,7 +253,8 @@ def fit_pose_confidence(
     """Fit the combined score and its threshold on VALIDATION poses (never the held-out set the figures are
     reported on). stats: one `pose_statistics` dict per pose that PnP found, correct: whether each is
     (ADD(-S) < 0.1 d). Returns the JSON dict stored as the checkpoint's calibration["pose_confidence"]:
-    {"format", "version", "features", "score", "logistic", "threshold", "false_alarm", "term_thresholds",
+    {"format", "version", "features", "score", "logistic" (None for the spread score), "threshold",
+    "false_alarm", "term_thresholds",
     "min_inliers", "n_correct", "n_wrong", "validation_false_alarm", "validation_detection", "fitted_on"}.
     Raises ValueError when there are too few poses of either kind."""
     if not 0.0 < float(false_alarm) < 1.0:
@@ -235,7 +281,7 @@ def fit_pose_confidence(
     if (~y & eligible).sum() >= MIN_WRONG_FOR_LOGISTIC:
         params["logistic"] = fit_logistic(X[eligible], y[eligible], l2)
     else:
-        params["score"] = "p_value"
+        params["score"] = "pose_spread"
     scores = np.array([score_of(s, params) for s in stats], np.float64)
     ok = y & eligible
     # the threshold holds the rate over all correct poses, those already refused by the inlier floor included
@@ -247,6 +293,8 @@ def fit_pose_confidence(
         "p_value": false_alarm_threshold(pv[ok], false_alarm),
         "inlier_fraction": false_alarm_threshold(X[ok, 1], false_alarm),
         "localizer_score": false_alarm_threshold(X[ok, 2], false_alarm),
+        # the spread is bad when LARGE: the (1 − false_alarm) quantile, through −log spread
+        "pose_spread": float(math.exp(-false_alarm_threshold(-X[ok, 3], false_alarm))),
     }
     flagged = ~eligible | (scores < tau)
     params.update(
@@ -352,14 +400,19 @@ def check_params(params: dict) -> dict:
     if not isinstance(terms, dict):
         raise ValueError(f"pose_confidence.term_thresholds must be a dict, got {terms!r}")
     for k in terms:
-        if k not in ("p_value", "inlier_fraction", "localizer_score"):
-            raise ValueError(f"pose_confidence.term_thresholds.{k}: unknown term")
-        _number(terms, k, 0.0, 1.0, where="term_thresholds.")
+        if k not in TERMS:
+            raise ValueError(f"pose_confidence.term_thresholds.{k}: unknown term (one of {list(TERMS)})")
+        _number(terms, k, 0.0, 1.0 if k != "pose_spread" else math.inf, where="term_thresholds.")
     return params
 
 
+TERMS = ("p_value", "inlier_fraction", "localizer_score", "pose_spread")
+
+
 def _features_of(stats: dict) -> np.ndarray:
-    return features(chi2_z(stats["p_value"]), stats["inlier_fraction"], stats["localizer_score"])
+    return features(
+        chi2_z(stats["p_value"]), stats["inlier_fraction"], stats["localizer_score"], stats.get("pose_spread")
+    )
 
 
 # ---------------------------------------------------------------------------------------------- one pose
@@ -377,22 +430,24 @@ def pose_statistics(
     localizer_score: float | None,
 ) -> dict:
     """The statistics of one pose: {"chi2", "dof", "p_value", "n_inliers", "inlier_fraction",
-    "localizer_score"}. xyz [K, 3], uv [K, 2], cov [K, 2, 2] are the full keypoint list; inliers index it.
-    The χ² is `min_residual_chi2` over the inliers from (R, t); chi2 and p_value are None (no test) when a
+    "localizer_score", "pose_spread"}. xyz [K, 3], uv [K, 2], cov [K, 2, 2] are the full keypoint list;
+    inliers index it. The χ² is `min_residual_chi2` over the inliers from (R, t), the spread `pose_spread` of
+    the weighted pose covariance at that minimum; chi2, p_value and pose_spread are None (no test) when a
     covariance is not finite and positive definite or there are fewer than 3 inliers."""
     inl = np.asarray(inliers, np.int64).ravel()
     n = int(inl.size)
     dof = chi2_dof(n)
     chi2: float | None = None
+    spread: float | None = None
     if n >= 3:
         c = np.asarray(cov, np.float64)[inl]
         if np.all(np.isfinite(c)):
+            xi, ui = np.asarray(xyz, np.float64)[inl], np.asarray(uv, np.float64)[inl]
             try:
-                chi2, _, _ = min_residual_chi2(
-                    np.asarray(xyz)[inl], np.asarray(uv)[inl], c, K, np.asarray(R), np.asarray(t)
-                )
+                chi2, Rm, tm = min_residual_chi2(xi, ui, c, K, np.asarray(R), np.asarray(t))
+                spread = pose_spread(xyz, Rm, pose_covariance(xi, ui, K, Rm, tm, cov=c, weighted=True))
             except ValueError:  # a covariance that is not positive definite: no test
-                chi2 = None
+                chi2, spread = None, None
     return {
         "chi2": chi2,
         "dof": dof,
@@ -400,10 +455,11 @@ def pose_statistics(
         "n_inliers": n,
         "inlier_fraction": inlier_fraction(n, n_used),
         "localizer_score": None if localizer_score is None else float(localizer_score),
+        "pose_spread": spread,
     }
 
 
-STAT_KEYS = ("chi2", "dof", "p_value", "n_inliers", "inlier_fraction", "localizer_score")
+STAT_KEYS = ("chi2", "dof", "p_value", "n_inliers", "inlier_fraction", "localizer_score", "pose_spread")
 
 
 def stats_of(confidence: dict) -> dict | None:
@@ -419,8 +475,8 @@ def decide(
 ) -> dict:
     """The `confidence` object of the predict result from one pose's statistics (None: no pose) and the fitted
     parameters (None: the unfitted χ² test at `false_alarm`, default 5 %):
-    {"chi2", "dof", "p_value", "n_inliers", "inlier_fraction", "localizer_score", "score", "valid",
-    "threshold", "reasons", "fitted"}."""
+    {"chi2", "dof", "p_value", "n_inliers", "inlier_fraction", "localizer_score", "pose_spread", "score",
+    "valid", "threshold", "reasons", "fitted"}."""
     fa = float(
         false_alarm if false_alarm is not None else (params or {}).get("false_alarm", DEFAULT_FALSE_ALARM)
     )
@@ -455,8 +511,11 @@ def decide(
     loc = stats["localizer_score"]
     if loc is not None and loc < terms.get("localizer_score", -1.0):
         reasons.append(f"weak localiser score ({loc:.2f})")
+    sp = stats.get("pose_spread")
+    if sp is not None and sp > terms.get("pose_spread", math.inf):
+        reasons.append(f"pose uncertain (predicted spread {sp:.3f} of the keypoints' diameter)")
     if score < threshold and not reasons:
-        reasons.append(f"combined score {score:.3g} below the threshold {threshold:.3g}")
+        reasons.append(f"score {score:.3g} below the threshold {threshold:.3g}")
     out["valid"] = bool(stats["n_inliers"] >= n_min and score >= threshold)
     # reasons explain a refusal only: the decision is the combined score's, one weak term does not refuse a pose
     out["reasons"] = [] if out["valid"] else reasons

@@ -169,8 +169,9 @@ class PredictConfig:
     # cheaper per call here than "png" (lossless, smaller; for remote links). See bench/predict.py.
     encoding: str = "raw"
     # fitted pose-confidence parameters (confidence.fit_pose_confidence); None: the checkpoint's
-    # calibration["pose_confidence"], else the unfitted χ² test
-    confidence: dict | None = None
+    # calibration["pose_confidence"], else the unfitted χ² test; False: the unfitted test whatever is stored
+    # (keyloc evaluate --fit-confidence, which fits new ones)
+    confidence: dict | bool | None = None
 
 
 class Predictor:
@@ -204,7 +205,17 @@ class Predictor:
             self.config.refine = bool(self.two_stage and (info.get("config") or {}).get("refine"))
         stored = (info.get("calibration") or {}).get("pose_confidence")
         params = self.config.confidence if self.config.confidence is not None else stored
-        self.confidence_params = conf.check_params(params) if params is not None else None
+        if params is False:
+            params = None
+        try:
+            self.confidence_params = conf.check_params(params) if params is not None else None
+        except ValueError as e:
+            where = (
+                "the checkpoint's calibration"
+                if self.config.confidence is None
+                else "PredictConfig.confidence"
+            )
+            raise ValueError(f"{self.model_path}: {where}: {e}") from None
 
     def close(self) -> None:
         self.scene.close()
