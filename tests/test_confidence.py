@@ -181,6 +181,74 @@ def test_the_roc_curve_by_hand():
     assert C.roc_curve(scores, correct, None, 0.4)["detection_at_5pct"] == 1.0
 
 
+def test_the_evaluation_counts_wrong_poses_flagged_and_correct_kept():
+    from scene_server.convert.evaluate import ObjectModel, Run, TargetRecord, confidence_aggregates, redecide
+    from scene_server.convert.recall import Model
+    from scene_server.convert.symmetry import identity_only
+
+    pts = np.random.default_rng(0).uniform(-0.05, 0.05, (50, 3))
+    d = float(np.linalg.norm(pts[:, None] - pts[None], axis=2).max())
+    obj = ObjectModel(Model(pts=pts, diameter=d, syms=identity_only(), faces=None), False, pts[:8])
+    R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
+    run = Run("r", {})
+    # (pose offset along x as a fraction of d, p-value): two correct kept, one correct flagged, two wrong
+    # poses of which one is flagged, one frame without a pose
+    cases = [(0.0, 0.5), (0.02, 0.3), (0.05, 1e-4), (0.3, 0.2), (0.5, 1e-6), (None, None)]
+    for i, (off, p) in enumerate(cases):
+        if off is None:
+            pose, conf_ = {"success": False}, C.decide(None, None)
+        else:
+            pose = {
+                "success": True,
+                "R": R.tolist(),
+                "t": (t + [off * d, 0, 0]).tolist(),
+                "inliers": list(range(8)),
+            }
+            stats = {"chi2": 1.0, "dof": 10, "p_value": p, "n_inliers": 8, "inlier_fraction": 1.0,
+                     "localizer_score": 0.9, "pose_spread": 0.01}  # fmt: skip
+            conf_ = C.decide(stats, None)
+        run.records.append(
+            TargetRecord(
+                0,
+                i,
+                1,
+                0,
+                K,
+                640,
+                480,
+                R,
+                t,
+                np.zeros((8, 2)),
+                None,
+                np.array([0, 0, 10.0, 10.0]),
+                100.0,
+                np.zeros((8, 2)),
+                np.broadcast_to(np.eye(2), (8, 2, 2)),
+                np.ones(8),
+                np.ones(8, bool),
+                pose,
+                confidence=conf_,
+            )  # fmt: skip
+        )
+    run.absent = [
+        {**C.decide(None, None, found=False), "found": False},
+        {**C.decide(None, None), "found": True},
+    ]
+    a = confidence_aggregates(run, {1: obj})
+    assert (a["n_correct"], a["n_wrong"], a["n_no_pose"]) == (3, 2, 1) and not a["fitted"]
+    assert a["correct_kept"] == pytest.approx(2 / 3) and a["wrong_flagged"] == 0.5
+    assert a["wrong_or_no_pose_flagged"] == pytest.approx(2 / 3) and a["threshold"] == 0.05
+    assert a["absent"] == {"n_images": 2, "flagged": 1.0, "not_found": 0.5}
+    # the ROC over the p-values: τ = 1e-6 flags nothing, 1e-4 the wrong 1e-6, ... 0.5+ everything
+    assert a["roc"]["detection"] == pytest.approx([0, 0.5, 0.5, 1, 1, 1])
+    assert a["roc"]["false_alarm"] == pytest.approx([0, 0, 1 / 3, 1 / 3, 2 / 3, 1])
+    # after a fit (here: the spread score, a threshold no pose reaches) every record is decided again
+    params = {**_params(), "score": "pose_spread", "logistic": None, "threshold": 0.999}
+    redecide(run, C.check_params(params))
+    b = confidence_aggregates(run, {1: obj})
+    assert b["fitted"] and b["threshold"] == 0.999 and b["correct_kept"] == 0.0 and b["wrong_flagged"] == 1.0
+
+
 def _params():
     rng = np.random.default_rng(1)
     return C.fit_pose_confidence(

@@ -388,11 +388,10 @@ def redecide(run: Run, params: dict | None) -> None:
     ]
 
 
-def confidence_aggregates(run: Run, per_target: list[dict], objects: dict[int, ObjectModel]) -> dict:
+def confidence_aggregates(run: Run, objects: dict[int, ObjectModel]) -> dict:
     """The pose confidence over a run (module doc). Correct: a pose with ADD(-S) < 0.1 d; wrong: a pose with
     ADD(-S) ≥ 0.1 d; no pose: PnP or the localiser found none (always flagged, counted apart). The ROC sweeps
     the score threshold τ of the rule "flag when below the inlier floor or s < τ" over the poses."""
-    del per_target
     recs = [r for r in run.records if r.confidence is not None]
     if not recs:
         return {"available": False}
@@ -466,7 +465,7 @@ def aggregate(
     per_target = [target_metrics(r, objects[r.obj_id]) for r in run.records]
     agg = pose_aggregates(run.records, per_target, objects)
     agg["keypoints"] = keypoint_aggregates(run.records)
-    agg["confidence"] = confidence_aggregates(run, per_target, objects)
+    agg["confidence"] = confidence_aggregates(run, objects)
     agg["bop19"] = bop_ar(run.records, targets, scenes, objects, depth_loader)
     times = [r.time_s for r in run.records if r.time_s >= 0]
     agg["time_s"] = _stats(times)
