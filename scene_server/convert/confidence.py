@@ -376,7 +376,8 @@ def check_params(params: dict) -> dict:
         raise ValueError(f"pose_confidence.format must be {FORMAT!r}, got {params.get('format')!r}")
     if params.get("version") != VERSION:
         raise ValueError(
-            f"pose_confidence.version {params.get('version')!r} is not supported (want {VERSION})"
+            f"pose_confidence.version {params.get('version')!r} is not supported (want {VERSION}; fit it again: "
+            "keyloc evaluate --fit-confidence on the validation set)"
         )
     if list(params.get("features") or []) != list(FEATURES):
         raise ValueError(f"pose_confidence.features must be {list(FEATURES)}, got {params.get('features')!r}")
