@@ -6,8 +6,8 @@ batches, in the same run (goal >= 0.95); and its GFLOP/s against a dense matmul 
   batch 16, 96x96 (the default crop), AdamW, one torch thread, fp32 channels_last (this CPU has no native bf16).
 - baseline: the same Trainer's model and optimiser in a plain loop over 8 pre-made batches (no data work, no
   schedule, no clipping): forward, loss, backward, step.
-- GFLOP/s: 3 x the forward FLOPs (torch.utils.flop_counter) x batch x steps/s; the peak is torch.mm of 2048x2048
-  in fp32 (and bf16) at one thread.
+- GFLOP/s: 3 x the forward FLOPs (torch.utils.flop_counter) x batch x steps/s; the peak is torch.mm of square
+  matrices (up to 2048) in fp32 (and bf16) at one thread.
 Rounds alternate; the figure is the median of the per-round ratios.
 """
 
@@ -27,15 +27,25 @@ gl.import_pyrender()
 import torch  # noqa: E402
 
 
-def mm_gflops(dtype) -> float:
-    a = torch.randn(2048, 2048, dtype=dtype)
-    b = torch.randn(2048, 2048, dtype=dtype)
-    torch.mm(a, b)
-    t0 = time.perf_counter()
-    n = 3
-    for _ in range(n):
+def mm_gflops(dtype, max_n: int = 2048, min_s: float = 0.3) -> float:
+    """GFLOP/s of torch.mm of n x n matrices, n doubled from 256 until one product takes min_s (or n = max_n):
+    a CPU without native bf16 emulates it at ~1 GFLOP/s, where a fixed 2048 would take 15 s a product."""
+    n = 256
+    while True:
+        a = torch.randn(n, n, dtype=dtype)
+        b = torch.randn(n, n, dtype=dtype)
         torch.mm(a, b)
-    return 2 * 2048**3 * n / (time.perf_counter() - t0) / 1e9
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        dt = time.perf_counter() - t0
+        if dt >= min_s or n >= max_n:
+            break
+        n *= 2
+    reps = 3
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        torch.mm(a, b)
+    return 2 * n**3 * reps / (time.perf_counter() - t0) / 1e9
 
 
 def main() -> None:
@@ -114,7 +124,8 @@ def main() -> None:
         waits.append(w)
     k_rate = float(np.median([p[0] for p in pairs]))
     gflops = 3 * gflop_fwd * 16 * k_rate
-    peak32, peak16 = mm_gflops(torch.float32), mm_gflops(torch.bfloat16)
+    min_s = 0.05 if a.quick else 0.3
+    peak32, peak16 = mm_gflops(torch.float32, min_s=min_s), mm_gflops(torch.bfloat16, min_s=min_s)
     emit(
         "two-stage trainer (keypoint StageLoop with compositing thread) vs bare PyTorch loop",
         round(k_rate, 3),

@@ -571,6 +571,11 @@ class OnnxPredictor(Predictor):
             self.config.pnp = PnPSpec.parse(TWO_STAGE_PNP, TWO_STAGE_RANSAC_PX)
         if self.config.min_score is None:
             self.config.min_score = TWO_STAGE_MIN_SCORE
+        # the export carries no fitted pose confidence: the caller's parameters, else the unfitted χ² test
+        from scene_server.convert import confidence as conf
+
+        given = self.config.confidence
+        self.confidence_params = None if given is None else conf.check_params(given)
 
     def close(self) -> None:
         self.model.sessions.clear()
