@@ -6,8 +6,11 @@ sockets and no PNG (the NN service's own predict handler called directly on the 
 The ratio round trip / in-process is the cost of the two services. The goal (issue 9) is < 0.1 s per
 prediction with t = 1 for the default model on this CPU; the thesis reports 0.3-0.8 s.
 
-The model is the NN service's default (1-stack hourglass, 64 features, 256x256 full-image input) with untrained
-weights (timing does not depend on them), 8 keypoints, on a 640x480 image. One thread per process.
+The model is the NN service's single-network default (1-stack hourglass, 64 features, 256x256 full-image input)
+with untrained weights (timing does not depend on them), 8 keypoints, on a 640x480 image; then the two-stage
+estimator (the demo's default: localiser on 160x120, keypoint net on a 96x96 crop, RANSAC + LM), raw image, against
+TwoStage.predict + the same solve_pnp in-process (goals: t = 1 under 50 ms, t = 20 under 150 ms). One thread per
+process.
 
     python bench/predict.py            # 20 rounds at t = 1 (PNG and raw image), 5 at t = 20
     python bench/predict.py --quick    # 3 and 2 rounds (the services' start-up dominates: ~30-50 s here)
@@ -124,6 +127,7 @@ def main() -> None:
                 f"{medb['total']:.1f} ms (nn {medb['nn']:.1f}, pnp {medb['pnp']:.1f}) [{rounds} rounds]",
                 flush=True,
             )
+    two = two_stage_rows(tmp, a.rounds, a.rounds_t20, a.quick)
     load = os.getloadavg()[0]
     for (t, enc), (med, medb) in rows.items():
         emit(
@@ -136,6 +140,76 @@ def main() -> None:
             f"pnp {med['pnp']:.1f} ms; load average {load:.1f}; ratio = round trip / in-process",
             baseline_name="same work in-process, no sockets",
         )
+
+    for t, med, medb in two:
+        emit(
+            f"predict round trip, two-stage estimator, t={t} (default localiser + 96 px crop net, 640x480, "
+            "8 keypoints, through both services)",
+            med["total"] / 1e3,
+            medb["total"] / 1e3,
+            "s",
+            "< 0.05 s at t = 1" if t == 1 else "< 0.15 s at t = 20",
+            notes=f"decode {med['decode']:.1f} / nn {med['nn']:.1f} (in nn_server {med['nn_service']:.1f}) / "
+            f"pnp {med['pnp']:.1f} ms; load average {load:.1f}; ratio = round trip / in-process "
+            "(TwoStage.predict + the same RANSAC + LM solve_pnp)",
+            baseline_name="same work in-process, no sockets",
+        )
+
+
+def two_stage_rows(tmp: Path, rounds: int, rounds_t20: int, quick: bool) -> list[tuple[int, dict, dict]]:
+    """The two-stage estimator (untrained, min_score 0 so the keypoint stage always runs) through both services
+    with the image sent raw, interleaved round by round with the same work in this process."""
+    import cv2
+
+    from clients.services import services
+    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
+    from scene_server.camera import Camera
+    from scene_server.convert.pipeline import KeypointSet, PredictConfig, Predictor, floor_covariances
+    from scene_server.convert.pnp import select_keypoints, solve_pnp
+
+    xyz = np.array([[x, y, z] for x in (-0.04, 0.04) for y in (-0.025, 0.025) for z in (-0.015, 0.015)])
+    names = [f"kp{i:02d}" for i in range(len(xyz))]
+    cfg = TwoStageConfig.from_dict({"min_score": 0.0})
+    model = TwoStage(cfg, names, "0" * 64, xyz, ObjectGeometry(0.1, [0.0, 0.0, 0.0], 0.05, xyz.tolist()))
+    path = model.save(tmp / "two_stage.pt")
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), (7, 7), 2)
+    camera = Camera(K=[[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]], width=640, height=480)
+    keypoints = KeypointSet(names, xyz, "0" * 64, None, 1.0)
+    size = (camera.width, camera.height)
+
+    def in_process(t: int) -> dict:
+        t0 = time.perf_counter()
+        r = model.predict(image, t=t, seed=0)
+        t1 = time.perf_counter()
+        used = select_keypoints(r["uv"], r["score"], 0.0, size)
+        cov, _ = floor_covariances(r["cov"][used])
+        solve_pnp(keypoints.xyz[used], r["uv"][used], camera.K, method="epnp_iterative", ransac=True,
+                  ransac_px=5.0, refine="lm", cov=cov)  # fmt: skip
+        t2 = time.perf_counter()
+        return {"decode": 0.0, "nn": 1e3 * (t1 - t0), "pnp": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)}
+
+    out = []
+    keys = ("decode", "nn", "nn_service", "pnp", "total")
+    with services() as (scene_ep, nn_ep):
+        for t, n in ((1, rounds), (20, rounds_t20)) if not quick else ((1, rounds),):
+            with Predictor(scene_ep, nn_ep, path, keypoints, PredictConfig(mc=t, min_score=0.0)) as pred:
+                pred.predict(image, camera)  # warm-up
+                in_process(t)
+                svc, base = [], []
+                for _ in range(n):
+                    r = pred.predict(image, camera)
+                    svc.append({**r["timing_ms"], "nn_service": r["nn_timing_ms"]["total"]})
+                    base.append(in_process(t))
+            med = {k: statistics.median(r[k] for r in svc) for k in keys}
+            medb = {k: statistics.median(r[k] for r in base) for k in ("decode", "nn", "pnp", "total")}
+            print(
+                f"two-stage t={t:2d}: round trip total {med['total']:.1f} ms (nn {med['nn']:.1f}, inside nn_server "
+                f"{med['nn_service']:.1f}, pnp {med['pnp']:.1f}); in-process {medb['total']:.1f} ms [{n} rounds]",
+                flush=True,
+            )
+            out.append((t, med, medb))
+    return out
 
 
 if __name__ == "__main__":
