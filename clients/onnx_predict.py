@@ -313,6 +313,7 @@ class OnnxTwoStage:
         )
         self.hull_m = np.asarray(_field(man, "geometry.hull_m", where, list), np.float64).reshape(-1, 3)
         self.step = int((man.get("source") or {}).get("keypoint_step") or 0)
+        self.pose_confidence = man.get("pose_confidence")  # None: the export carries no fitted confidence
         if len(self.keypoints_xyz) != len(self.keypoint_names):
             raise OnnxModelError(
                 f"{where}: field keypoints.xyz_m has {len(self.keypoints_xyz)} points for "
@@ -571,11 +572,14 @@ class OnnxPredictor(Predictor):
             self.config.pnp = PnPSpec.parse(TWO_STAGE_PNP, TWO_STAGE_RANSAC_PX)
         if self.config.min_score is None:
             self.config.min_score = TWO_STAGE_MIN_SCORE
-        # the export carries no fitted pose confidence: the caller's parameters, else the unfitted χ² test
+        # the caller's parameters, else the export's fitted ones, else the unfitted χ² test (as the service's)
         from scene_server.convert import confidence as conf
 
-        given = self.config.confidence
-        self.confidence_params = None if given is None else conf.check_params(given)
+        given = self.config.confidence if self.config.confidence is not None else self.model.pose_confidence
+        try:
+            self.confidence_params = None if given is None else conf.check_params(given)
+        except ValueError as e:
+            raise OnnxModelError(f"{where}: {e}") from None
 
     def close(self) -> None:
         self.model.sessions.clear()

@@ -130,10 +130,27 @@ def fitted(tmp_path_factory):
     q = np.quantile(m.predict(frames[0].image, t=1)["score"], [0.25, 0.5, 0.75]).tolist()
     m.kp.calibration = {"scales": {"softmax": CALIBRATION_SCALE},
                         "softmax_bins": {"edges": q, "scales": BIN_SCALES, "global": CALIBRATION_SCALE}}  # fmt: skip
+    m.kp.calibration["pose_confidence"] = _pose_confidence()
     m.save(tmp / "model.pt")
     assert main(["export", "--model", str(tmp / "model.pt"), "--out", str(tmp / "onnx")]) == 0
     return SimpleNamespace(tmp=tmp, model=m, keypoints=ks, kp_path=kp_path, frames=frames, K=K,
                            onnx=tmp / "onnx", mesh=lm)  # fmt: skip
+
+
+def _pose_confidence() -> dict:
+    """Pose-confidence parameters fitted on synthetic validation statistics (a spread score: 3 wrong poses)."""
+    from scene_server.convert.confidence import fit_pose_confidence
+
+    rng = np.random.default_rng(3)
+    stats = [
+        {"chi2": 1.0, "dof": 14, "p_value": 0.5, "n_inliers": 10, "inlier_fraction": 0.9,
+         "localizer_score": 0.9, "pose_spread": float(sp)}
+        for sp in np.exp(rng.normal(np.log(0.03), 0.4, 40))
+    ] + [
+        {"chi2": 1.0, "dof": 14, "p_value": 0.5, "n_inliers": 10, "inlier_fraction": 0.9,
+         "localizer_score": 0.9, "pose_spread": 0.2}
+    ] * 3  # fmt: skip
+    return fit_pose_confidence(stats, [True] * 40 + [False] * 3, 0.05, fitted_on="synthetic")
 
 
 def _onnx_model(fitted):
@@ -384,6 +401,11 @@ def test_onnx_and_service_runtimes_write_the_same_result(fitted, scene_service, 
     assert same_crop
     assert np.abs(_arrays(ra)[0] - _arrays(rb)[0]).max() <= UV_TOL_PX
     assert ra["pose"]["success"] and rb["pose"]["success"]
+    # both runtimes decide with the checkpoint's fitted pose confidence (the export carries it)
+    for key in ("fitted", "threshold", "score_kind"):
+        if key in ra["confidence"]:
+            assert ra["confidence"][key] == rb["confidence"][key], key
+    assert ra["confidence"]["fitted"] is True and ra["confidence"]["valid"] == rb["confidence"]["valid"]
     _poses_agree(
         f.path.name, rb["pose"], np.array(ra["pose"]["R"]), np.array(ra["pose"]["t"]), ra["pose"]["inliers"]
     )
@@ -556,3 +578,20 @@ def test_the_latency_benchmarks_loop_runs_on_the_exported_model(fitted, monkeypa
         fitted.model, fitted.keypoints, fitted.frames[0].image, cam, fitted.onnx, 1, 1
     )
     assert on > 0 and tb > 0 and np.isfinite(ratio) and ratio > 0
+
+
+def test_the_export_carries_the_fitted_pose_confidence_and_a_bad_one_is_one_line(fitted, tmp_path):
+    import shutil
+
+    from clients.onnx_predict import MANIFEST, OnnxModelError, OnnxPredictor
+
+    man = json.loads((fitted.onnx / MANIFEST).read_text())
+    assert man["pose_confidence"] == json.loads(json.dumps(_pose_confidence()))
+    with OnnxPredictor(fitted.onnx, fitted.keypoints) as pred:
+        assert pred.confidence_params["threshold"] == man["pose_confidence"]["threshold"]
+    bad = tmp_path / "onnx"
+    shutil.copytree(fitted.onnx, bad)
+    man["pose_confidence"]["threshold"] = "high"
+    (bad / MANIFEST).write_text(json.dumps(man))
+    with pytest.raises(OnnxModelError, match=r"keyloc_onnx.json: pose_confidence.threshold"):
+        OnnxPredictor(bad, fitted.keypoints)
