@@ -304,7 +304,9 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
             if now - last_status >= opts.status_every_s:
                 last_status = now
                 try:
-                    status, _ = nn.call("train_status", {}, timeout_s=2.0, retries=1)
+                    # as for the save below: no poll waits past the silence budget
+                    left_s = max(0.5, min(2.0, opts.dead_after_s - (time.monotonic() - nn_ok_at)))
+                    status, _ = nn.call("train_status", {}, timeout_s=left_s, retries=1)
                     nn_ok_at = time.monotonic()
                 except ServiceTimeout:
                     if time.monotonic() - nn_ok_at > opts.dead_after_s:
@@ -350,12 +352,15 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
             if now - last_save >= opts.save_every_s:
                 last_save = now
                 try:
-                    # a checkpoint of the two-stage model takes well under a second; a silent service is dead
+                    # a checkpoint of the two-stage model takes well under a second; a silent service is dead.
+                    # The save waits only for what is left of the silence budget, so a service that died just
+                    # before it is reported dead_after_s after its last answer, not dead_after_s after the save
+                    left_s = max(1.0, opts.dead_after_s - (time.monotonic() - nn_ok_at))
                     res, _ = nn.call(
                         "save",
                         {"path": str(out.resolve())},
                         wait_busy_s=30.0,
-                        timeout_s=opts.dead_after_s,
+                        timeout_s=left_s,
                         retries=1,
                     )
                     saved_step = res.get("step")

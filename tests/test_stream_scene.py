@@ -106,8 +106,10 @@ def test_a_killed_nn_service_is_reported_within_ten_seconds(inputs, service_fact
     nn.kill()
     t_kill = time.monotonic()
     th.join(timeout=30)
+    print(f"the stream ended {time.monotonic() - t_kill:.1f} s after the kill")
     assert not th.is_alive(), "the stream did not notice that the NN service died"
-    assert time.monotonic() - t_kill < 13.0  # 10 s of silence, plus one status poll
+    # 10 s of silence (no poll or save waits past it: measured 10.1 s; a save in flight took 13.4 s before)
+    assert time.monotonic() - t_kill < 13.0
     assert caught and isinstance(caught[0], StreamError), caught
     msg = str(caught[0])
     assert nn.endpoint in msg and "rerun the same command" in msg and "last saved at step" in msg
