@@ -40,6 +40,7 @@ from scene_server.convert.pipeline import (
     PredictConfig,
     Predictor,
     _failed_pose,
+    confidence_params,
     floor_covariances,
 )
 
@@ -573,11 +574,8 @@ class OnnxPredictor(Predictor):
         if self.config.min_score is None:
             self.config.min_score = TWO_STAGE_MIN_SCORE
         # the caller's parameters, else the export's fitted ones, else the unfitted χ² test (as the service's)
-        from scene_server.convert import confidence as conf
-
-        given = self.config.confidence if self.config.confidence is not None else self.model.pose_confidence
         try:
-            self.confidence_params = None if given is None else conf.check_params(given)
+            self.confidence_params = confidence_params(self.config.confidence, self.model.pose_confidence)
         except ValueError as e:
             raise OnnxModelError(f"{where}: {e}") from None
 

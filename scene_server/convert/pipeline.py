@@ -204,11 +204,8 @@ class Predictor:
         if self.config.refine is None:
             self.config.refine = bool(self.two_stage and (info.get("config") or {}).get("refine"))
         stored = (info.get("calibration") or {}).get("pose_confidence")
-        params = self.config.confidence if self.config.confidence is not None else stored
-        if params is False:
-            params = None
         try:
-            self.confidence_params = conf.check_params(params) if params is not None else None
+            self.confidence_params = confidence_params(self.config.confidence, stored)
         except ValueError as e:
             where = (
                 "the checkpoint's calibration"
@@ -478,6 +475,14 @@ class Predictor:
             "mc": self.config.mc,
             "min_score": self.config.min_score,
         }
+
+
+def confidence_params(given: dict | bool | None, stored: dict | None) -> dict | None:
+    """The pose-confidence parameters a predictor decides with: the caller's (PredictConfig.confidence; False:
+    none, so the unfitted χ² test), else the model's stored ones, else None; checked by confidence.check_params
+    (a ValueError names the field)."""
+    params = given if given is not None else stored
+    return None if params is None or params is False else conf.check_params(params)
 
 
 def pose_statistics(
