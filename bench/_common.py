@@ -47,3 +47,42 @@ def emit(
     }
     print("BENCH_RESULT " + json.dumps(row), flush=True)
     return row
+
+
+def untrained_two_stage(overrides: dict | None = None):
+    """An untrained two-stage model (TwoStageConfig defaults + overrides, min_score 0 so the keypoint stage always
+    runs) on a box's 8 corners, with its KeypointSet, a 640x480 textured-noise image and its camera: the inputs of
+    the latency benchmarks (timing does not depend on the weights)."""
+    import cv2
+    import numpy as np
+
+    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
+    from scene_server.camera import Camera
+    from scene_server.convert.pipeline import KeypointSet
+
+    xyz = np.array([[x, y, z] for x in (-0.04, 0.04) for y in (-0.025, 0.025) for z in (-0.015, 0.015)])
+    names = [f"kp{i:02d}" for i in range(len(xyz))]
+    cfg = TwoStageConfig.from_dict({**(overrides or {}), "min_score": 0.0})
+    model = TwoStage(cfg, names, "0" * 64, xyz, ObjectGeometry(0.1, [0.0, 0.0, 0.0], 0.05, xyz.tolist()))
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), (7, 7), 2)
+    camera = Camera(K=[[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]], width=640, height=480)
+    return model, KeypointSet(names, xyz, "0" * 64, None, 1.0), image, camera
+
+
+def two_stage_pose_in_process(model, keypoints, image, camera, t: int) -> tuple[float, float]:
+    """(nn s, pnp s) of image -> pose in this process: TwoStage.predict, then the two-stage solve_pnp (RANSAC
+    over epnp_iterative at 5 px, then LM) on the floored covariances, as the predictors run it."""
+    import time
+
+    from scene_server.convert.pipeline import floor_covariances
+    from scene_server.convert.pnp import select_keypoints, solve_pnp
+
+    t0 = time.perf_counter()
+    r = model.predict(image, t=t, seed=0)
+    t1 = time.perf_counter()
+    used = select_keypoints(r["uv"], r["score"], 0.0, (camera.width, camera.height))
+    cov, _ = floor_covariances(r["cov"][used])
+    solve_pnp(keypoints.xyz[used], r["uv"][used], camera.K, method="epnp_iterative", ransac=True,
+              ransac_px=5.0, refine="lm", cov=cov)  # fmt: skip
+    return t1 - t0, time.perf_counter() - t1

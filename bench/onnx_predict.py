@@ -23,7 +23,7 @@ from pathlib import Path
 os.environ.setdefault("KEYLOC_THREADS", "1")
 
 import numpy as np  # noqa: E402
-from _common import emit  # noqa: E402
+from _common import emit, two_stage_pose_in_process, untrained_two_stage  # noqa: E402
 
 TINY = {
     "crop_size": 64,
@@ -35,23 +35,10 @@ TINY = {
 
 def make_model(tmp: Path, quick: bool):
     """An untrained two-stage model (default or tiny), its ONNX export, a 640x480 image and its camera."""
-    import cv2
-
     from nn_server.export import export_two_stage
-    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
-    from scene_server.camera import Camera
-    from scene_server.convert.pipeline import KeypointSet
 
-    xyz = np.array([[x, y, z] for x in (-0.04, 0.04) for y in (-0.025, 0.025) for z in (-0.015, 0.015)])
-    names = [f"kp{i:02d}" for i in range(len(xyz))]
-    cfg = TwoStageConfig.from_dict({**(TINY if quick else {}), "min_score": 0.0})
-    geometry = ObjectGeometry(0.1, [0.0, 0.0, 0.0], 0.05, xyz.tolist())
-    model = TwoStage(cfg, names, "0" * 64, xyz, geometry)
+    model, keypoints, image, camera = untrained_two_stage(TINY if quick else None)
     export_two_stage(model, tmp / "onnx")
-    rng = np.random.default_rng(0)
-    image = cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), (7, 7), 2)
-    camera = Camera(K=[[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]], width=640, height=480)
-    keypoints = KeypointSet(names, xyz, "0" * 64, None, 1.0)
     return model, keypoints, image, camera
 
 
@@ -59,19 +46,10 @@ def measure(model, keypoints, image: np.ndarray, camera, onnx_dir: Path, t: int,
     """(onnx median s, torch median s, median of the pairs' onnx/torch ratios) over `pairs` interleaved pairs
     of image -> pose, after one warm-up call of each."""
     from clients.onnx_predict import OnnxPredictor
-    from scene_server.convert.pipeline import PredictConfig, floor_covariances
-    from scene_server.convert.pnp import select_keypoints, solve_pnp
-
-    size = (camera.width, camera.height)
+    from scene_server.convert.pipeline import PredictConfig
 
     def torch_path() -> float:
-        t0 = time.perf_counter()
-        r = model.predict(image, t=t, seed=0)
-        used = select_keypoints(r["uv"], r["score"], 0.0, size)
-        cov, _ = floor_covariances(r["cov"][used])
-        solve_pnp(keypoints.xyz[used], r["uv"][used], camera.K, method="epnp_iterative", ransac=True,
-                  ransac_px=5.0, refine="lm", cov=cov)  # fmt: skip
-        return time.perf_counter() - t0
+        return sum(two_stage_pose_in_process(model, keypoints, image, camera, t))
 
     with OnnxPredictor(onnx_dir, keypoints, PredictConfig(mc=t)) as pred:
 

@@ -30,7 +30,7 @@ os.environ.setdefault("KEYLOC_THREADS", "1")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import numpy as np  # noqa: E402
-from _common import emit  # noqa: E402
+from _common import emit, two_stage_pose_in_process, untrained_two_stage  # noqa: E402
 
 
 def make_inputs(tmp: Path, n_kp: int = 8):
@@ -159,35 +159,15 @@ def main() -> None:
 def two_stage_rows(tmp: Path, rounds: int, rounds_t20: int, quick: bool) -> list[tuple[int, dict, dict]]:
     """The two-stage estimator (untrained, min_score 0 so the keypoint stage always runs) through both services
     with the image sent raw, interleaved round by round with the same work in this process."""
-    import cv2
-
     from clients.services import services
-    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
-    from scene_server.camera import Camera
-    from scene_server.convert.pipeline import KeypointSet, PredictConfig, Predictor, floor_covariances
-    from scene_server.convert.pnp import select_keypoints, solve_pnp
+    from scene_server.convert.pipeline import PredictConfig, Predictor
 
-    xyz = np.array([[x, y, z] for x in (-0.04, 0.04) for y in (-0.025, 0.025) for z in (-0.015, 0.015)])
-    names = [f"kp{i:02d}" for i in range(len(xyz))]
-    cfg = TwoStageConfig.from_dict({"min_score": 0.0})
-    model = TwoStage(cfg, names, "0" * 64, xyz, ObjectGeometry(0.1, [0.0, 0.0, 0.0], 0.05, xyz.tolist()))
+    model, keypoints, image, camera = untrained_two_stage()
     path = model.save(tmp / "two_stage.pt")
-    rng = np.random.default_rng(0)
-    image = cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), (7, 7), 2)
-    camera = Camera(K=[[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]], width=640, height=480)
-    keypoints = KeypointSet(names, xyz, "0" * 64, None, 1.0)
-    size = (camera.width, camera.height)
 
     def in_process(t: int) -> dict:
-        t0 = time.perf_counter()
-        r = model.predict(image, t=t, seed=0)
-        t1 = time.perf_counter()
-        used = select_keypoints(r["uv"], r["score"], 0.0, size)
-        cov, _ = floor_covariances(r["cov"][used])
-        solve_pnp(keypoints.xyz[used], r["uv"][used], camera.K, method="epnp_iterative", ransac=True,
-                  ransac_px=5.0, refine="lm", cov=cov)  # fmt: skip
-        t2 = time.perf_counter()
-        return {"decode": 0.0, "nn": 1e3 * (t1 - t0), "pnp": 1e3 * (t2 - t1), "total": 1e3 * (t2 - t0)}
+        nn_s, pnp_s = two_stage_pose_in_process(model, keypoints, image, camera, t)
+        return {"decode": 0.0, "nn": 1e3 * nn_s, "pnp": 1e3 * pnp_s, "total": 1e3 * (nn_s + pnp_s)}
 
     out = []
     keys = ("decode", "nn", "nn_service", "pnp", "total")
