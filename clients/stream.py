@@ -290,6 +290,10 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
     failure: str | None = None
     saved_step = None
 
+    def silence_left_s() -> float:
+        """What is left of the NN service's silence budget (dead_after_s since its last answer)."""
+        return opts.dead_after_s - (time.monotonic() - nn_ok_at)
+
     def dead(silent_s: float) -> str:
         saved = f"last saved at step {saved_step}" if saved_step is not None else "not saved in this run"
         return (
@@ -305,7 +309,7 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
                 last_status = now
                 try:
                     # as for the save below: no poll waits past the silence budget
-                    left_s = max(0.5, min(2.0, opts.dead_after_s - (time.monotonic() - nn_ok_at)))
+                    left_s = max(0.5, min(2.0, silence_left_s()))
                     status, _ = nn.call("train_status", {}, timeout_s=left_s, retries=1)
                     nn_ok_at = time.monotonic()
                 except ServiceTimeout:
@@ -355,7 +359,7 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
                     # a checkpoint of the two-stage model takes well under a second; a silent service is dead.
                     # The save waits only for what is left of the silence budget, so a service that died just
                     # before it is reported dead_after_s after its last answer, not dead_after_s after the save
-                    left_s = max(1.0, opts.dead_after_s - (time.monotonic() - nn_ok_at))
+                    left_s = max(1.0, silence_left_s())
                     res, _ = nn.call(
                         "save",
                         {"path": str(out.resolve())},
