@@ -56,9 +56,9 @@ def untrained_two_stage(overrides: dict | None = None):
     import cv2
     import numpy as np
 
+    from clients.predictor import KeypointSet
+    from keyloc.camera import Camera
     from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
-    from scene_server.camera import Camera
-    from scene_server.convert.pipeline import KeypointSet
 
     xyz = np.array([[x, y, z] for x in (-0.04, 0.04) for y in (-0.025, 0.025) for z in (-0.015, 0.015)])
     names = [f"kp{i:02d}" for i in range(len(xyz))]
@@ -75,8 +75,8 @@ def two_stage_pose_in_process(model, keypoints, image, camera, t: int) -> tuple[
     over epnp_iterative at 5 px, then LM) on the floored covariances, as the predictors run it."""
     import time
 
-    from scene_server.convert.pipeline import floor_covariances
-    from scene_server.convert.pnp import select_keypoints, solve_pnp
+    from clients.predictor import floor_covariances
+    from keyloc.convert.pnp import select_keypoints, solve_pnp
 
     t0 = time.perf_counter()
     r = model.predict(image, t=t, seed=0)

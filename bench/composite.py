@@ -18,14 +18,14 @@ import time
 import numpy as np
 from _common import emit
 
-from scene_server import gl
+from keyloc.render import gl
 
 gl.import_pyrender()
 
 import torch  # noqa: E402
 
-from scene_server.assets import default_object_path  # noqa: E402
-from scene_server.control.randomize import RandomizationConfig, for_mesh, sample_frame  # noqa: E402
+from keyloc.assets import default_object_path  # noqa: E402
+from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame  # noqa: E402
 
 
 def main() -> None:
@@ -37,15 +37,15 @@ def main() -> None:
 
     cv2.setNumThreads(1)
     from clients.stream import object_geometry
+    from keyloc.control.groundtruth import render_frame
+    from keyloc.control.pool import PoolSpec, ViewRenderer, pool_manifest
+    from keyloc.formats.pool import write_manifest
+    from keyloc.keypoints import Keypoint, KeypointSet, MeshRef
+    from keyloc.mesh import load_mesh
+    from keyloc.render.renderer import Renderer
     from nn_server import composite as CP
     from nn_server.two_stage import StageLoop, TwoStage, TwoStageConfig
     from nn_server.view_training import PoolViews
-    from scene_server.control.groundtruth import render_frame
-    from scene_server.control.pool import PoolSpec, ViewRenderer, pool_manifest
-    from scene_server.control.pool_format import write_manifest
-    from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef
-    from scene_server.mesh import load_mesh
-    from scene_server.render import Renderer
 
     n_views, n_crops, budget = (64, 64, 4.0) if a.quick else (256, 1000, 40.0)
     lm = load_mesh(default_object_path(), "m")

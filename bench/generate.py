@@ -36,7 +36,7 @@ def _object(tmp: Path):
     if shared.exists():
         import trimesh
 
-        from scene_server.mesh import load_mesh
+        from keyloc.mesh import load_mesh
 
         lm = load_mesh(shared, "mm")
         pts, _ = trimesh.sample.sample_surface(lm.mesh, 12, seed=0)
@@ -48,13 +48,13 @@ def _object(tmp: Path):
 
 
 def bare_pyrender(mesh_path, units, cfg, n: int, seed: int) -> float:
-    from scene_server import gl
+    from keyloc.render import gl
 
     pyrender = gl.import_pyrender()
     import numpy as np
 
-    from scene_server.control.randomize import for_mesh, sample_frame
-    from scene_server.mesh import load_mesh
+    from keyloc.control.randomize import for_mesh, sample_frame
+    from keyloc.mesh import load_mesh
 
     mesh = load_mesh(mesh_path, units).mesh
     cfg = for_mesh(cfg, mesh)
@@ -85,8 +85,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("-n", type=int, default=None)
     a = ap.parse_args(argv)
-    from scene_server.control.generate import generate
-    from scene_server.control.randomize import RandomizationConfig
+    from keyloc.control.generate import generate
+    from keyloc.control.randomize import RandomizationConfig
 
     n = a.n or (6 if a.quick else 60)
     cfg = (

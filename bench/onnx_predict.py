@@ -46,7 +46,7 @@ def measure(model, keypoints, image: np.ndarray, camera, onnx_dir: Path, t: int,
     """(onnx median s, torch median s, median of the pairs' onnx/torch ratios) over `pairs` interleaved pairs
     of image -> pose, after one warm-up call of each."""
     from clients.onnx_predict import OnnxPredictor
-    from scene_server.convert.pipeline import PredictConfig
+    from clients.predictor import PredictConfig
 
     def torch_path() -> float:
         return sum(two_stage_pose_in_process(model, keypoints, image, camera, t))

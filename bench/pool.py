@@ -1,7 +1,7 @@
 """Pool rendering: views/s of keyloc's pool renderer against a bare single-sample pyrender loop rendering the same
 windows, in the same run (disk writes excluded), and the render_pool op through a real scene service.
 
-- keyloc: scene_server.control.pool.ViewRenderer.view(i): sample the frame, place the 64-px-grid window, render
+- keyloc: keyloc.control.pool.ViewRenderer.view(i): sample the frame, place the 64-px-grid window, render
   RGB + depth (one single-sample pass), cut the patch, ray-cast the keypoints' visibility.
 - baseline: a bare pyrender OffscreenRenderer (single-sample framebuffer patch) with the scene built once, set_pose
   per view, the same window size and the same camera (K with the principal point shifted, + 0.5), the same lights
@@ -19,14 +19,14 @@ import time
 import numpy as np
 from _common import emit, median_ratio
 
-from scene_server import gl
+from keyloc.render import gl
 
 pyrender = gl.import_pyrender()
 
-from scene_server.assets import default_object_path  # noqa: E402
-from scene_server.control.pool import ViewRenderer, hull_vertices, view_window  # noqa: E402
-from scene_server.control.randomize import RandomizationConfig, for_mesh, sample_frame  # noqa: E402
-from scene_server.mesh import load_mesh  # noqa: E402
+from keyloc.assets import default_object_path  # noqa: E402
+from keyloc.control.pool import ViewRenderer, hull_vertices, view_window  # noqa: E402
+from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame  # noqa: E402
+from keyloc.mesh import load_mesh  # noqa: E402
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -116,7 +116,7 @@ def main() -> None:
         mesh_id = c.call("load_mesh", {"path": str(default_object_path()), "units": "m"}, timeout_s=120)[0][
             "mesh_id"
         ]
-        from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef
+        from keyloc.keypoints import Keypoint, KeypointSet, MeshRef
 
         ks = KeypointSet(MeshRef(lm.path, lm.sha256, lm.scale_to_m),
                          [Keypoint(f"kp{j}", [float(x) for x in p], None, "manual") for j, p in enumerate(kp)])  # fmt: skip

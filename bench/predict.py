@@ -39,9 +39,9 @@ def make_inputs(tmp: Path, n_kp: int = 8):
     import torch
     import trimesh
 
+    from keyloc.keypoints import Keypoint, KeypointSet, MeshRef, save_keypoints
+    from keyloc.mesh import load_mesh
     from nn_server.trainer import Trainer
-    from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef, save_keypoints
-    from scene_server.mesh import load_mesh
 
     torch.set_num_threads(1)
     mesh = trimesh.creation.box(extents=(0.08, 0.05, 0.03))
@@ -77,11 +77,11 @@ def main() -> None:
     import torch
 
     from clients.cmd_predict import read_image
+    from clients.predictor import PredictConfig, Predictor, load_keypoint_set
     from clients.services import services
+    from keyloc.camera import load_camera
+    from keyloc.convert.pnp import select_keypoints, solve_pnp
     from nn_server import ops as nn_ops
-    from scene_server.camera import load_camera
-    from scene_server.convert.pipeline import PredictConfig, Predictor, load_keypoint_set
-    from scene_server.convert.pnp import select_keypoints, solve_pnp
 
     torch.set_num_threads(1)
     tmp = Path(tempfile.mkdtemp(prefix="keyloc-bench-predict-"))
@@ -159,8 +159,8 @@ def main() -> None:
 def two_stage_rows(tmp: Path, rounds: int, rounds_t20: int, quick: bool) -> list[tuple[int, dict, dict]]:
     """The two-stage estimator (untrained, min_score 0 so the keypoint stage always runs) through both services
     with the image sent raw, interleaved round by round with the same work in this process."""
+    from clients.predictor import PredictConfig, Predictor
     from clients.services import services
-    from scene_server.convert.pipeline import PredictConfig, Predictor
 
     model, keypoints, image, camera = untrained_two_stage()
     path = model.save(tmp / "two_stage.pt")

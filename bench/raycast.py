@@ -21,7 +21,7 @@ import numpy as np
 import trimesh
 from _common import emit
 
-from scene_server.generate.raycast import camera_rays_model, raycast
+from keyloc.generate.raycast import camera_rays_model, raycast
 
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
 R = np.eye(3)

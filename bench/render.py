@@ -19,14 +19,14 @@ import time
 import numpy as np
 from _common import emit, median_ratio
 
-from scene_server import gl
+from keyloc.render import gl
 
 pyrender = gl.import_pyrender()
 
 import trimesh  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from scene_server.render import Renderer, SceneObject  # noqa: E402
+from keyloc.render.renderer import Renderer, SceneObject  # noqa: E402
 
 W, H = 640, 480
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])

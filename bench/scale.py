@@ -30,11 +30,11 @@ def main() -> None:
     pairs_n, warm_s, window_s = (1, 2.5, 2.0) if a.quick else (5, 4.0, 12.0)
     from clients.services import start
     from clients.stream import two_stage_config
+    from keyloc.assets import default_object_path
+    from keyloc.control.randomize import RandomizationConfig, for_mesh
+    from keyloc.keypoints import Keypoint, KeypointSet, MeshRef
+    from keyloc.mesh import load_mesh
     from protocol.client import Client
-    from scene_server.assets import default_object_path
-    from scene_server.control.randomize import RandomizationConfig, for_mesh
-    from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef
-    from scene_server.mesh import load_mesh
 
     lm = load_mesh(default_object_path(), "m")
     kp = lm.mesh.vertices[::14]

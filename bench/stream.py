@@ -45,7 +45,7 @@ FEEDER = r"""
 import sys, time, numpy as np
 sys.path.insert(0, sys.argv[3])
 from protocol.client import Client
-from scene_server.control.feeder import frame_request
+from scene_server.feeder import frame_request
 d = np.load(sys.argv[2], allow_pickle=False)
 imgs, uvs, viss, K = d["images"], d["uv"], d["vis"], d["K"]
 c = Client(sys.argv[1])
@@ -66,10 +66,10 @@ def prerender(tmp: Path) -> tuple[Path, Path, Path, object]:
     sys.path.insert(0, str(REPO / "tests"))
     from _control_common import small_config, write_object
 
-    from scene_server.control.groundtruth import render_frame
-    from scene_server.control.randomize import for_mesh, sample_frame
-    from scene_server.mesh import load_mesh
-    from scene_server.render import Renderer
+    from keyloc.control.groundtruth import render_frame
+    from keyloc.control.randomize import for_mesh, sample_frame
+    from keyloc.mesh import load_mesh
+    from keyloc.render.renderer import Renderer
 
     mesh, kp, xyz = write_object(tmp, n_kp=8)
     cfg = small_config(

@@ -20,7 +20,7 @@ import time
 import numpy as np
 from _common import emit, median_ratio
 
-from scene_server import gl
+from keyloc.render import gl
 
 gl.import_pyrender()
 
@@ -59,15 +59,15 @@ def main() -> None:
     from torch.utils.flop_counter import FlopCounterMode
 
     from clients.stream import object_geometry
+    from keyloc.assets import default_object_path
+    from keyloc.control.pool import PoolSpec, ViewRenderer, pool_manifest
+    from keyloc.control.randomize import RandomizationConfig, for_mesh
+    from keyloc.formats.pool import write_manifest
+    from keyloc.keypoints import Keypoint, KeypointSet, MeshRef
+    from keyloc.mesh import load_mesh
     from nn_server import composite as CP
     from nn_server.two_stage import ObjectGeometry, StageLoop, TwoStage, TwoStageConfig
     from nn_server.view_training import PoolViews
-    from scene_server.assets import default_object_path
-    from scene_server.control.pool import PoolSpec, ViewRenderer, pool_manifest
-    from scene_server.control.pool_format import write_manifest
-    from scene_server.control.randomize import RandomizationConfig, for_mesh
-    from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef
-    from scene_server.mesh import load_mesh
 
     rounds, seconds, n_views = (1, 3.0, 64) if a.quick else (5, 30.0, 256)
     lm = load_mesh(default_object_path(), "m")

@@ -1,6 +1,6 @@
 """keyloc demo [--minutes M] [--out DIR] [--scene EP [EP ...] --nn EP]
 
-The main job end to end on the bundled default object (scene_server/assets), from nothing but its CAD model and a
+The main job end to end on the bundled default object (keyloc/assets.py), from nothing but its CAD model and a
 camera, with the two-stage estimator (docs/guide/demo.md):
 
 1. services: an NN service and one scene service per core, on loopback (or --scene/--nn);
@@ -90,8 +90,8 @@ def set_threads() -> None:
     os.environ.setdefault("KEYLOC_THREADS", "1")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     os.environ.setdefault("MPLBACKEND", "Agg")
+    from keyloc.control.generate import set_thread_env
     from protocol.threads import configure_threads
-    from scene_server.control.generate import set_thread_env
 
     configure_threads()
     set_thread_env()
@@ -126,7 +126,7 @@ def demo_config(camera, rotation: str = "upright", heldout: bool = False):
     procedural backgrounds, distractors; the held-out and validation sets have occluders in 60 % of frames."""
     import dataclasses
 
-    from scene_server.control.randomize import RandomizationConfig
+    from keyloc.control.randomize import RandomizationConfig
 
     K = camera.K
     cfg = RandomizationConfig(
@@ -165,7 +165,7 @@ def seed_keypoints(scene, mesh_path: Path, camera, out: Path, n: int, seed: int,
     import numpy as np
 
     from clients.demo_report import keypoints_figure
-    from scene_server.convert.pipeline import load_keypoint_set
+    from clients.predictor import load_keypoint_set
 
     mesh_info, _ = scene.call("load_mesh", {"path": str(mesh_path), "units": "auto"}, timeout_s=120)
     mesh_id = mesh_info["mesh_id"]
@@ -189,7 +189,7 @@ def render_data(
 ):
     """The view pool through the scene services, then the held-out and validation sets."""
     from clients.cmd_pool import render_pool
-    from scene_server.control.generate import generate
+    from keyloc.control.generate import generate
 
     cfg = demo_config(camera, args.rotation)
     s = render_pool(
@@ -272,7 +272,7 @@ def rewrite_checkpoint(model_path: Path, calibration: dict | None = None, config
 def validate(scene_ep, nn_ep, model_path, keypoints, val_dir, mc: int, lm, log) -> dict:
     """Decoder, refine pass and covariance calibration chosen on the validation set through the services
     (clients/two_stage_settings.py), then stored in the checkpoint."""
-    from scene_server.convert.pipeline import PredictConfig, Predictor
+    from clients.predictor import PredictConfig, Predictor
 
     from .two_stage_settings import choose_and_calibrate, dataset_records
 
@@ -329,11 +329,11 @@ def _services(args, log):
 
 def run(args) -> int:
     set_threads()
+    from keyloc.assets import default_camera_path, default_object_path
+    from keyloc.camera import load_camera
+    from keyloc.control.generate import GenerateError
+    from keyloc.mesh import load_mesh
     from protocol.client import Client, RemoteError, ServiceTimeout
-    from scene_server.assets import default_camera_path, default_object_path
-    from scene_server.camera import load_camera
-    from scene_server.control.generate import GenerateError
-    from scene_server.mesh import load_mesh
 
     from .cmd_pool import PoolRenderError
     from .demo_report import demo_numbers, report_markdown, summary_table, write_outputs

@@ -119,10 +119,10 @@ def load_object(dataset, obj_id: int, models_dir: Path | None, kp3d):
     import numpy as np
     import trimesh
 
-    from scene_server.convert.evaluate import ObjectModel
-    from scene_server.convert.pose_error import model_diameter
-    from scene_server.convert.recall import Model
-    from scene_server.convert.symmetry import has_symmetries, identity_only, symmetry_transformations
+    from keyloc.convert.symmetry import has_symmetries, identity_only, symmetry_transformations
+    from keyloc.score.evaluate import ObjectModel
+    from keyloc.score.pose_error import model_diameter
+    from keyloc.score.recall import Model
 
     root = dataset.root
     if models_dir is None:
@@ -154,9 +154,9 @@ def gt_record_fields(frame, inst, kp3d, obj, width: int, height: int, dataset_kp
     """GT inputs of a TargetRecord: projected keypoints, vis, bbox_obj and object area."""
     import numpy as np
 
-    from scene_server.camera import project
-    from scene_server.control.bop_reader import bbox_of_points
-    from scene_server.convert.pose_error import silhouette_polygon
+    from keyloc.camera import project
+    from keyloc.formats.bop_reader import bbox_of_points
+    from keyloc.score.pose_error import silhouette_polygon
 
     uv_gt, _ = project(kp3d, frame.K, inst.R, inst.t)
     vis = inst.vis if (dataset_kp_matches and inst.vis is not None and len(inst.vis) == len(kp3d)) else None
@@ -201,8 +201,8 @@ def store_pose_confidence(model_path: str | Path, params: dict, out_path: str | 
     import torch
 
     torch.set_num_threads(1)
+    from keyloc.convert.confidence import check_params
     from nn_server import checkpoint as C
-    from scene_server.convert.confidence import check_params
 
     ck = C.load_checkpoint(model_path)
     ck["calibration"] = {**(ck.get("calibration") or {}), "pose_confidence": check_params(params)}
@@ -218,9 +218,9 @@ def absent_images(folder: Path) -> list[Path]:
 
 
 def fit_confidence(run_, obj, false_alarm: float, dataset: str) -> dict:
-    """Fit the pose confidence on a run's records (scene_server/convert/confidence.py)."""
-    from scene_server.convert import confidence as conf
-    from scene_server.convert.evaluate import pose_correct
+    """Fit the pose confidence on a run's records (keyloc/convert/confidence.py)."""
+    from keyloc.convert import confidence as conf
+    from keyloc.score.evaluate import pose_correct
 
     recs = [
         r
@@ -239,10 +239,10 @@ def run(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from protocol import keyloc_version
-    from protocol.client import RemoteError, ServiceTimeout
-    from scene_server.control.bop_reader import Dataset, DatasetError
-    from scene_server.convert.evaluate import (
+    from clients.overlay import contact_sheet, draw_pose_overlay
+    from clients.predictor import PnPSpec, PredictConfig, Predictor, load_keypoint_set
+    from keyloc.formats.bop_reader import Dataset, DatasetError
+    from keyloc.score.evaluate import (
         Run,
         TargetRecord,
         aggregate,
@@ -250,9 +250,9 @@ def run(args) -> int:
         scenes_from_records,
         write_outputs,
     )
-    from scene_server.convert.overlay import contact_sheet, draw_pose_overlay
-    from scene_server.convert.pipeline import PnPSpec, PredictConfig, Predictor, load_keypoint_set
-    from scene_server.convert.recall import GtInstance, load_targets
+    from keyloc.score.recall import GtInstance, load_targets
+    from protocol import keyloc_version
+    from protocol.client import RemoteError, ServiceTimeout
 
     from .services import services
 

@@ -52,10 +52,10 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from scene_server.control.generate import set_thread_env
+    from keyloc.control.generate import set_thread_env
 
     set_thread_env()
-    from scene_server.control.generate import GenerateError, config_from_file, generate
+    from keyloc.control.generate import GenerateError, config_from_file, generate
 
     try:
         overrides = {"width": args.width, "height": args.height}

@@ -1,6 +1,6 @@
 """keyloc pool --mesh M --keypoints kp.json -n N --out POOL [--seed S] [--workers W | --scene EP [EP ...]]
 
-Renders a view pool (scene_server/control/pool_format.py): N object-only views with exact ground truth, which
+Renders a view pool (keyloc/formats/pool.py): N object-only views with exact ground truth, which
 training composites onto new backgrounds again and again (render once, composite many). The scene services do
 the rendering (`render_pool`, one shard of 64 views per call); with --scene, the running services at those
 endpoints share the shards (they must all see --out, e.g. on a shared folder), otherwise --workers services are
@@ -62,13 +62,13 @@ def render_pool(
 ) -> dict:
     """Render (or resume, or extend) the pool through scene services; returns a summary dict."""
     from clients.services import start
+    from keyloc.control.generate import load_keypoints_file
+    from keyloc.control.pool import PoolSpec, pending_shards
+    from keyloc.control.randomize import RandomizationConfig, for_mesh
+    from keyloc.formats.pool import PoolError, read_manifest
+    from keyloc.mesh import load_mesh
     from protocol.client import Client
     from protocol.errors import RemoteError, ServiceTimeout
-    from scene_server.control.generate import load_keypoints_file
-    from scene_server.control.pool import PoolSpec, pending_shards
-    from scene_server.control.pool_format import PoolError, read_manifest
-    from scene_server.control.randomize import RandomizationConfig, for_mesh
-    from scene_server.mesh import load_mesh
 
     if n < 1:
         raise PoolRenderError("-n must be >= 1")
@@ -186,7 +186,7 @@ def render_pool(
 
 
 def run(args) -> int:
-    from scene_server.control.generate import GenerateError, config_from_file
+    from keyloc.control.generate import GenerateError, config_from_file
 
     try:
         cfg = config_from_file(args.config, width=args.width, height=args.height)

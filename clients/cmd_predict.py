@@ -123,7 +123,7 @@ def load_mesh_for_overlay(keypoints):
     """(vertices m, faces) of the keypoint set's mesh, or None when the file is not there."""
     if keypoints.mesh_path is None or not Path(keypoints.mesh_path).exists():
         return None
-    from scene_server.mesh import load_mesh
+    from keyloc.mesh import load_mesh
 
     units = "mm" if abs(keypoints.scale_to_m - 0.001) < 1e-12 else "m"
     m = load_mesh(keypoints.mesh_path, units=units).mesh
@@ -134,8 +134,8 @@ def write_overlay(path: Path, image, result: dict, camera, mesh, sigma: float) -
     import cv2
     import numpy as np
 
-    from scene_server.camera import undistort_image
-    from scene_server.convert.overlay import draw_pose_overlay
+    from clients.overlay import draw_pose_overlay
+    from keyloc.camera import undistort_image
 
     if result.get("image_frame") == "undistorted":
         image = undistort_image(image, camera)
@@ -168,7 +168,7 @@ def _bop_cameras(scene: Path):
     """{image stem: Camera} from a BOP scene's scene_camera.json (image size read from each image)."""
     import cv2
 
-    from scene_server.camera import Camera
+    from keyloc.camera import Camera
 
     cams = json.loads((scene / "scene_camera.json").read_text())
     out = {}
@@ -192,7 +192,7 @@ def _is_robot_keypoint_set(path) -> bool:
 
 
 def _add_robot_fields(result: dict, robot) -> None:
-    from scene_server.convert.robot import fused_keypoints
+    from keyloc.convert.robot import fused_keypoints
 
     result["pose"]["frame"] = "T_cam_base"
     result["joints"] = {"names": list(robot.robot.joint_names), "positions": [float(v) for v in robot.q]}
@@ -218,7 +218,7 @@ def _predictor(args, keypoints, config):
         with OnnxPredictor(args.model, keypoints, config) as predictor:
             yield predictor
         return
-    from scene_server.convert.pipeline import Predictor
+    from clients.predictor import Predictor
 
     from .services import services
 
@@ -230,9 +230,9 @@ def _predictor(args, keypoints, config):
 
 
 def run(args) -> int:
+    from clients.predictor import PnPSpec, PredictConfig, load_keypoint_set, load_prior
+    from keyloc.camera import CameraFileError, load_camera
     from protocol.client import RemoteError, ServiceTimeout
-    from scene_server.camera import CameraFileError, load_camera
-    from scene_server.convert.pipeline import PnPSpec, PredictConfig, load_keypoint_set, load_prior
 
     image_path = Path(args.image)
     if not image_path.exists():
@@ -270,8 +270,8 @@ def run(args) -> int:
     if _is_robot_keypoint_set(args.keypoints):
         # A robot: the joint angles (--prior joints.json) put the link keypoints in the base frame, so PnP gives
         # T_cam_base (DREAM); with T_cam_base known too, FK also gives the prior heatmaps (PK-ROKED).
-        from scene_server.convert.pipeline import KeypointSet
-        from scene_server.convert.robot import robot_inputs
+        from clients.predictor import KeypointSet
+        from keyloc.convert.robot import robot_inputs
 
         if not args.prior:
             print(

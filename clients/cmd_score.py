@@ -51,9 +51,9 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    from keyloc.formats.bop_reader import DatasetError
+    from keyloc.score.results import score_results, write_report
     from protocol import keyloc_version
-    from scene_server.control.bop_reader import DatasetError
-    from scene_server.convert.score_results import score_results, write_report
 
     try:
         rep = score_results(

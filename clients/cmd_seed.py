@@ -3,8 +3,8 @@
 A mesh whose diameter is outside 1 mm - 20 m (almost always: wrong --units) is refused with exit code 2 unless
 --force is given.
 
-Runs in-process: it calls the same library the scene service's `seed` op calls (scene_server.mesh.load_mesh,
-scene_server.generate.seed.seed_keypoints), so no service is started and `--scene` is not needed.
+Runs in-process: it calls the same library the scene service's `seed` op calls (keyloc.mesh.load_mesh,
+keyloc.generate.seed.seed_keypoints), so no service is started and `--scene` is not needed.
 
     keyloc seed --mesh M --method {random,fps,orb,sift,surf} -n N --out kp.json
                 [--seed S] [--views V] [--min-spacing M] [--units m|mm|auto] [--force]
@@ -50,15 +50,15 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from scene_server.generate.keypoints_file import save_keypoints
-    from scene_server.generate.seed import (
+    from keyloc.generate.seed import (
         SeedError,
         import_keypoints,
         keypoint_spread,
         read_kpts3d_json,
         seed_keypoints,
     )
-    from scene_server.mesh import MeshLoadError, check_plausible_size, load_mesh
+    from keyloc.keypoints import save_keypoints
+    from keyloc.mesh import MeshLoadError, check_plausible_size, load_mesh
 
     try:
         lm = load_mesh(args.mesh, units=args.units)

@@ -78,11 +78,11 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from scene_server.control.generate import set_thread_env
+    from keyloc.control.generate import set_thread_env
 
     set_thread_env()
     from clients.stream import StreamError, options_from_args, stream
-    from scene_server.control.generate import GenerateError, config_from_file
+    from keyloc.control.generate import GenerateError, config_from_file
 
     try:
         overrides = {"width": args.width, "height": args.height}

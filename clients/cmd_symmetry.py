@@ -1,4 +1,4 @@
-"""`keyloc symmetry`: declare, check and detect the symmetries of a mesh (scene_server/generate/symmetry.py).
+"""`keyloc symmetry`: declare, check and detect the symmetries of a mesh (keyloc/generate/symmetry.py).
 
     keyloc symmetry detect MESH [--units m|mm|auto] [--tolerance F] [--accept] [--out DECL.json] [--overwrite]
     keyloc symmetry check  MESH DECL [--obj-id N] [--units m|mm|auto] [--tolerance F] [--accept] [--out DECL.json]
@@ -57,7 +57,7 @@ def add_parser(subparsers) -> None:
 
 
 def _load(args):
-    from scene_server.mesh import MeshLoadError, load_mesh
+    from keyloc.mesh import MeshLoadError, load_mesh
 
     try:
         return load_mesh(args.mesh, units=args.units)
@@ -67,7 +67,7 @@ def _load(args):
 
 
 def _tolerance(args) -> float:
-    from scene_server.generate.symmetry import DEFAULT_TOLERANCE
+    from keyloc.generate.symmetry import DEFAULT_TOLERANCE
 
     return DEFAULT_TOLERANCE if args.tolerance is None else float(args.tolerance)
 
@@ -94,7 +94,7 @@ def _save(sidecar: dict, path: Path, overwrite: bool) -> bool:
 
 
 def run_detect(args) -> int:
-    from scene_server.generate.symmetry import detect_symmetries, sidecar_json, sidecar_path
+    from keyloc.generate.symmetry import detect_symmetries, sidecar_json, sidecar_path
 
     lm = _load(args)
     if lm is None:
@@ -126,7 +126,7 @@ def run_detect(args) -> int:
 
 
 def run_check(args) -> int:
-    from scene_server.generate.symmetry import (
+    from keyloc.generate.symmetry import (
         SymmetryError,
         check_failure,
         check_symmetries,

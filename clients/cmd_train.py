@@ -120,7 +120,7 @@ def _run(args: argparse.Namespace) -> int:
 
     configure_threads(use_torch=False)  # KEYLOC_THREADS, before torch is imported (--threads overrides)
     if args.pool:
-        from scene_server import gl
+        from keyloc.render import gl
 
         gl.preload_torch_compiler()
         from .train_pool import run_pool

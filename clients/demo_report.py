@@ -26,7 +26,7 @@ def keypoints_figure(scene, mesh_id: str, camera, sets: dict, path: Path) -> Pat
     """The object rendered by the scene service with each keypoint set drawn over it (two views)."""
     import cv2
 
-    from scene_server.control.randomize import axis_angle_to_matrix
+    from keyloc.control.randomize import axis_angle_to_matrix
 
     K = camera.K
     tiles = []
@@ -80,7 +80,7 @@ def keypoints_figure(scene, mesh_id: str, camera, sets: dict, path: Path) -> Pat
 def pool_mean_uv(pool_dir: Path) -> np.ndarray:
     """[K, 2] mean location of each keypoint over the pool's views where it is in the image: the constant
     predictor's guess (what a network that ignores the image would learn from these views)."""
-    from scene_server.control.pool_format import Pool
+    from keyloc.formats.pool import Pool
 
     pool = Pool(pool_dir)
     s, c = None, None
@@ -112,7 +112,7 @@ def demo_numbers(eval_metrics: dict, heldout_dir: Path, pool_dir: Path, width: i
     "in-frame" = vis != 0. Baselines that use no image: the constant predictor (each keypoint at its mean pool
     location) and the shuffled-frame predictor (each frame gets the ground truth of the next frame).
     """
-    from scene_server.control.bop_reader import Dataset
+    from keyloc.formats.bop_reader import Dataset
 
     run = next(iter(eval_metrics["runs"].values()))
     agg, per = run["aggregate"], run["per_target"]
@@ -285,7 +285,7 @@ def summary_table(m: dict) -> str:
 
 
 def write_outputs(out: Path, metrics: dict, report: str) -> None:
-    from scene_server.convert.evaluate import clean_json
+    from keyloc.score.evaluate import clean_json
 
     (out / "metrics.json").write_text(json.dumps(clean_json(metrics), indent=1, allow_nan=False))
     (out / "report.md").write_text(report)

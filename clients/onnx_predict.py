@@ -15,7 +15,7 @@ tests/test_onnx_export.py holds each copy to its original: the same crops byte f
 1e-3 px of TwoStage.predict's. MC dropout draws its masks with numpy (seeded by `seed`), not with torch's
 generators: t > 1 gives other (equally distributed) samples than the torch path; t = 1 is the same computation.
 
-OnnxPredictor is the service Predictor (scene_server/convert/pipeline.py) with its two service calls replaced by
+OnnxPredictor is the service Predictor (clients/predictor.py) with its two service calls replaced by
 onnxruntime and an in-process solve_pnp, so results have the same schema and the same PnP as the service path.
 """
 
@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scene_server.convert.pipeline import (
+from clients.predictor import (
     COV_FLOOR_PX2,
     TWO_STAGE_MIN_SCORE,
     TWO_STAGE_PNP,
@@ -640,8 +640,7 @@ class OnnxPredictor(Predictor):
         self, uv: np.ndarray, cov: np.ndarray, K: np.ndarray, used: np.ndarray, spec: PnPSpec | None = None
     ) -> dict:
         """solve_pnp on the used keypoints, as the scene service runs it for Predictor.solve."""
-        from protocol.errors import OpError
-        from scene_server.convert.pnp import solve_pnp
+        from keyloc.convert.pnp import PnPError, solve_pnp
 
         spec = spec or self.config.pnp
         cov_used = None
@@ -653,7 +652,7 @@ class OnnxPredictor(Predictor):
                 self.keypoints.xyz[used], uv[used], np.asarray(K, np.float64), method=spec.method,
                 ransac=spec.ransac, ransac_px=spec.ransac_px, refine=spec.refine, cov=cov_used,
             )  # fmt: skip
-        except OpError as e:
+        except PnPError as e:
             if e.code != "not_enough_keypoints":
                 raise ValueError(f"solve_pnp: {e.message}") from None
             return _failed_pose(str(spec), [e.message])

@@ -94,8 +94,8 @@ def plot_loss(history: list[tuple[int, float]], path: str | Path) -> Path:
 
 def object_geometry(lm) -> dict:
     """The model-frame geometry a two-stage model keeps (metres): diameter, bounding sphere, convex hull."""
-    from scene_server.control.pool import hull_vertices
-    from scene_server.convert.crop import bounding_sphere
+    from keyloc.control.pool import hull_vertices
+    from keyloc.convert.crop import bounding_sphere
 
     c, r = bounding_sphere(lm.mesh.vertices)
     return {
@@ -161,10 +161,10 @@ def _fmt_status(st: dict | None, elapsed: float, feeders: dict) -> str:
 def stream(opts: StreamOptions) -> dict:
     """Run a stream as configured; returns a summary dict. Raises StreamError when it cannot go on."""
     from clients.services import services, start
+    from keyloc.control.generate import load_keypoints_file, set_thread_env
+    from keyloc.control.randomize import RandomizationConfig, for_mesh
+    from keyloc.mesh import load_mesh
     from protocol.errors import ServiceTimeout
-    from scene_server.control.generate import load_keypoints_file, set_thread_env
-    from scene_server.control.randomize import RandomizationConfig, for_mesh
-    from scene_server.mesh import load_mesh
 
     set_thread_env()
     if opts.frames is None and opts.minutes is None:

@@ -19,9 +19,9 @@ class TrainPoolError(RuntimeError):
 
 
 def model_for_pool(pool_dir: Path, two_stage: dict, seed: int):
+    from keyloc.formats.pool import PoolError, read_manifest
+    from keyloc.keypoints import KeypointFileError, from_json
     from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
-    from scene_server.control.pool_format import PoolError, read_manifest
-    from scene_server.generate.keypoints_file import KeypointFileError, from_json
 
     try:
         m = read_manifest(pool_dir)
@@ -43,10 +43,10 @@ def model_for_pool(pool_dir: Path, two_stage: dict, seed: int):
 def run_pool(args) -> int:
     import torch
 
+    from keyloc.formats.pool import PoolError
     from nn_server import checkpoint as C
     from nn_server.two_stage import TwoStage
     from nn_server.view_training import PoolViews, TwoStageSession
-    from scene_server.control.pool_format import PoolError
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -96,8 +96,8 @@ def run_pool(args) -> int:
     st = session.status()
     session.save(out)
     if args.validation:
-        from scene_server.convert.pnp import solve_pnp
-        from scene_server.mesh import load_mesh
+        from keyloc.convert.pnp import solve_pnp
+        from keyloc.mesh import load_mesh
 
         from .two_stage_settings import choose_and_calibrate, dataset_records
 
@@ -127,8 +127,8 @@ def estimate_in_process(model, image, K, t: int, decoder: str, refine: bool, sol
     """The Predictor.estimate dict of one image, in this process (TwoStage.predict and solve_pnp)."""
     import numpy as np
 
-    from scene_server.convert.crop import box_from_hull
-    from scene_server.convert.pipeline import TWO_STAGE_RANSAC_PX
+    from clients.predictor import TWO_STAGE_RANSAC_PX
+    from keyloc.convert.crop import box_from_hull
 
     n = len(model.keypoint_names)
 

@@ -7,7 +7,7 @@ frame: the estimate and its ground truth) and
 3. fits the covariance scales on every in-frame keypoint (visible and occluded) at t passes, one per bin of the
    keypoints' scores (nn_server/uncertainty/calibration.py fit_binned_scales), and reports coverage at s = 1, 2
    over visible and over occluded keypoints separately;
-4. fits the pose confidence (scene_server/convert/confidence.py) on the same records, their covariances
+4. fits the pose confidence (keyloc/convert/confidence.py) on the same records, their covariances
    rescaled to the new calibration (the poses and inliers do not depend on the covariances: RANSAC, EPnP and
    LM are unweighted), poses labelled correct when ADD < 0.1 d, and stores it as calibration["pose_confidence"].
    It needs the Predictor's estimates (inliers, localiser score, the applied covariance scale); the in-process
@@ -27,7 +27,7 @@ DECODERS = ("dark", "local")
 
 def dataset_records(dataset_dir, estimate: Callable) -> list[dict]:
     """Records of a keyloc dataset ("test" split): `estimate(image, K, (w, h))` -> the Predictor.estimate dict."""
-    from scene_server.control.bop_reader import Dataset
+    from keyloc.formats.bop_reader import Dataset
 
     ds = Dataset(dataset_dir, "test")
     out = []
@@ -50,7 +50,7 @@ def dataset_records(dataset_dir, estimate: Callable) -> list[dict]:
 
 def pck5_and_add(records: list[dict], vertices: np.ndarray, diameter: float) -> tuple[float, float]:
     """(PCK@5px over visible keypoints, ADD < 0.1 d recall) of records; misses count."""
-    from scene_server.convert.pose_error import add
+    from keyloc.score.pose_error import add
 
     e, ok = [], []
     for r in records:
@@ -115,9 +115,9 @@ def records_statistics(
     """(confidence.pose_statistics of each validation pose, ADD < 0.1 d of each) with the covariances rescaled
     from the scale the NN service applied (est["nn"]["covariance"]["scale"]) to `calibration`'s; frames without
     a pose are left out. None when the records are not the Predictor's (module doc, step 4)."""
+    from clients.predictor import pose_statistics
+    from keyloc.score.pose_error import add
     from nn_server.uncertainty.calibration import binned_scale
-    from scene_server.convert.pipeline import pose_statistics
-    from scene_server.convert.pose_error import add
 
     stats, correct = [], []
     for r in records:
@@ -146,7 +146,7 @@ def confidence_from_records(
 ) -> dict | None:
     """calibration["pose_confidence"] fitted on validation records (module doc, step 4), or None when the
     records are not the Predictor's. Raises ValueError when there are too few correct or wrong poses."""
-    from scene_server.convert import confidence as conf
+    from keyloc.convert import confidence as conf
 
     got = records_statistics(records, calibration, vertices, diameter)
     if got is None:

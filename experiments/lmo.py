@@ -17,7 +17,7 @@ on calibration renders) and not, on real and synthetic images.
 
 No ground truth at inference: without a prior the crop comes from the localiser (nn_server.localize, trained
 per object on the same renders for --loc-budget); PK networks crop around the prior pose
-(scene_server.convert.crop.box_from_pose). The prior model is documented in experiments/lmo_data.py.
+(keyloc.convert.crop.box_from_pose). The prior model is documented in experiments/lmo_data.py.
 
 Pieces write PIECES/<name>.json (default experiments/reports/lmo/pieces/); --merge writes report.md,
 report.json and PNG figures beside them. Models and the render cache live under runs/lmo/ (not committed).
@@ -189,7 +189,7 @@ class Context:
     """What the pieces of one object share: geometry, cache, keypoint layout, real targets, the localiser."""
 
     def __init__(self, shared: Path, obj_id: int, opts, log) -> None:
-        from scene_server.render import Renderer
+        from keyloc.render.renderer import Renderer
 
         self.shared, self.obj_id, self.opts, self.log = shared, obj_id, opts, log
         self.work = Path(opts.work)
@@ -214,7 +214,7 @@ class Context:
 
     def _object_model(self):
         from clients.cmd_evaluate import load_object
-        from scene_server.control.bop_reader import Dataset
+        from keyloc.formats.bop_reader import Dataset
 
         ds = Dataset(D.lmo_root(self.shared), "test")
         return load_object(ds, self.obj_id, None, np.zeros((0, 3)))
@@ -224,7 +224,7 @@ class Context:
         return idx, self.xyz_all[idx]
 
     def sphere_box(self, K, R, t) -> np.ndarray:
-        from scene_server.convert.crop import box_from_pose
+        from keyloc.convert.crop import box_from_pose
 
         return box_from_pose(K, R, t, self.centre, self.radius)
 
@@ -274,9 +274,9 @@ class Context:
 
 def train_keypoint_net(ctx: Context, net: str, seeder: str, budget_s: float, log) -> tuple[object, dict]:
     """Train (or load) the keypoint network of one piece; returns (trainer, training info)."""
+    from keyloc.camera import project
     from nn_server.localize import train_for
     from nn_server.trainer import InputConfig, Sample, TrainConfig, Trainer
-    from scene_server.camera import project
 
     idx, xyz = ctx.kp(seeder)
     tag = f"obj{ctx.obj_id:06d}_{seeder}_{net}"
@@ -324,8 +324,8 @@ def _input(ctx: Context, tr, f: D.Frame, xyz: np.ndarray, oracle: bool = False):
     """(Prepared, x, localisation) of a frame at inference: PK nets crop around the prior, others around the
     localiser's box. oracle=True crops a non-PK net around the GT pose's sphere box instead: a labelled
     diagnostic (it separates the keypoint network's error from the localiser's), never a reported method."""
+    from keyloc.camera import project
     from nn_server.trainer import Sample
-    from scene_server.camera import project
 
     k = len(xyz)
     if tr.model.uses_priors:
@@ -398,7 +398,7 @@ def calibrate(ctx: Context, tr, xyz: np.ndarray, idx: np.ndarray, mc: int):
 
 
 def _scene_gt(frames: list[D.Frame], obj_id: int):
-    from scene_server.convert.recall import BopScene, GtInstance
+    from keyloc.score.recall import BopScene, GtInstance
 
     scenes: dict[int, BopScene] = {}
     targets = []
@@ -411,10 +411,10 @@ def _scene_gt(frames: list[D.Frame], obj_id: int):
 
 
 def _records(ctx, frames, preds, xyz, idx, spec_text, cov_method=None):
-    from scene_server.camera import project
-    from scene_server.convert.evaluate import TargetRecord
-    from scene_server.convert.pipeline import PnPSpec
-    from scene_server.convert.pnp import solve_pnp
+    from clients.predictor import PnPSpec
+    from keyloc.camera import project
+    from keyloc.convert.pnp import solve_pnp
+    from keyloc.score.evaluate import TargetRecord
 
     spec = PnPSpec.parse(spec_text)
     recs = []
@@ -459,7 +459,7 @@ def _records(ctx, frames, preds, xyz, idx, spec_text, cov_method=None):
 
 
 def _metrics(ctx, frames, preds, xyz, idx, label) -> dict:
-    from scene_server.convert.evaluate import ObjectModel, Run, aggregate
+    from keyloc.score.evaluate import ObjectModel, Run, aggregate
 
     scenes, targets = _scene_gt(frames, ctx.obj_id)
     om = ctx.object_model
@@ -503,8 +503,8 @@ def slim(agg: dict) -> dict:
 def precision_table(frames, preds, xyz, idx) -> dict:
     """precision@s (chi2 reading, 1 - exp(-s²/2) ideal) per covariance method, uncalibrated and calibrated,
     over in-frame keypoints; and over visible ones (what calibration fits)."""
-    from scene_server.camera import project
-    from scene_server.convert import keypoint_error as ke
+    from keyloc.camera import project
+    from keyloc.score import keypoint_error as ke
 
     uv_g = np.stack([project(xyz, f.K, f.R, f.t)[0] for f in frames])
     uv_p = np.stack([p["uv"] for p in preds])
@@ -520,7 +520,7 @@ def precision_table(frames, preds, xyz, idx) -> dict:
 
 
 def localizer_stats(ctx, frames, preds) -> dict | None:
-    from scene_server.convert.crop import box_iou, centre_distance_ratio
+    from keyloc.convert.crop import box_iou, centre_distance_ratio
 
     locs = [p["loc"] for p in preds if p.get("loc") is not None]
     if not locs:
@@ -568,7 +568,7 @@ def evaluate_net(ctx, tr, seeder, calibration, mc, log) -> dict:
 def evaluate_baseline(ctx, kind: str, seeder: str) -> dict:
     """ "prior": keypoints projected with the prior pose, pose = the prior; "constant": each keypoint's mean
     in-image location over the training renders, pose by PnP."""
-    from scene_server.camera import project
+    from keyloc.camera import project
 
     idx, xyz = ctx.kp(seeder)
     k = len(idx)

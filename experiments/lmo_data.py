@@ -13,7 +13,7 @@ The cache lives under runs/ (never in the repository): DIR/<split>/%06d.png + %0
 uv [P, 2], vis [P], bbox_obj, px_count_all) and DIR/points.json (the union's layout). A finished frame has its
 npz; a rerun renders only the missing ones.
 
-The prior (the stand-in for robot kinematics) is scene_server.control.randomize.sample_prior: R_prior =
+The prior (the stand-in for robot kinematics) is keyloc.control.randomize.sample_prior: R_prior =
 exp(θ a) R with a uniform on the sphere and θ ~ U[0, 5°], t_prior = t + d with d uniform in a 2 cm ball. Renders
 draw it in sample_frame; real photos draw it with the same function from a per-image seed (PRIOR_SEED, im_id).
 """
@@ -57,7 +57,7 @@ def model_path(shared: Path, obj_id: int) -> Path:
 
 def render_config(shared: Path, obj_id: int, split: str, mesh):
     """The randomization of the renders of `obj_id` (module doc); held-out renders get more occluders."""
-    from scene_server.control.randomize import RandomizationConfig, for_mesh
+    from keyloc.control.randomize import RandomizationConfig, for_mesh
 
     others = tuple(str(model_path(shared, i)) for i in LMO_IDS if i != obj_id)
     cfg = RandomizationConfig(
@@ -88,8 +88,8 @@ def keypoint_sets(
 ) -> dict[str, dict]:
     """{seeder: keypoint-set JSON} for SEEDERS (N_KEYPOINTS each, seed 0), written to out_dir/<seeder>.json
     (read back when already there, so every piece of a run uses the same sets)."""
-    from scene_server.generate.keypoints_file import save_keypoints
-    from scene_server.generate.seed import seed_keypoints
+    from keyloc.generate.seed import seed_keypoints
+    from keyloc.keypoints import save_keypoints
 
     out_dir.mkdir(parents=True, exist_ok=True)
     loaded = None
@@ -121,9 +121,9 @@ _LOADED: dict = {}
 
 
 def loaded_mesh(shared: Path, obj_id: int):
-    """scene_server.mesh.load_mesh of an LM-O model (mm -> m), loaded once per process (ASCII PLY parsing and
+    """keyloc.mesh.load_mesh of an LM-O model (mm -> m), loaded once per process (ASCII PLY parsing and
     the exact diameter take seconds)."""
-    from scene_server.mesh import load_mesh
+    from keyloc.mesh import load_mesh
 
     key = str(model_path(shared, obj_id))
     if key not in _LOADED:
@@ -133,8 +133,8 @@ def loaded_mesh(shared: Path, obj_id: int):
 
 def object_geometry(shared: Path, obj_id: int):
     """(LoadedMesh, sphere centre, radius, localiser points [9, 3]) in metres, model frame."""
+    from keyloc.convert.crop import bounding_sphere, box_corners
     from nn_server.localize import localizer_points
-    from scene_server.convert.crop import bounding_sphere, box_corners
 
     loaded = loaded_mesh(shared, obj_id)
     c, r = bounding_sphere(loaded.mesh.vertices)
@@ -156,9 +156,9 @@ def render_cache(
     """Render (or complete) the cache of `obj_id`: counts = {split: n}. Returns {"layout", "seconds"}."""
     import cv2
 
-    from scene_server.control.groundtruth import render_frame
-    from scene_server.control.randomize import sample_frame
-    from scene_server.render import Renderer
+    from keyloc.control.groundtruth import render_frame
+    from keyloc.control.randomize import sample_frame
+    from keyloc.render.renderer import Renderer
 
     cv2.setNumThreads(1)
     loaded, _c, _r, loc = object_geometry(shared, obj_id)
@@ -280,7 +280,7 @@ def points_layout(cache: Path) -> tuple[np.ndarray, dict[str, list[int]]]:
 def real_prior(R: np.ndarray, t: np.ndarray, im_id: int, obj_id: int) -> tuple[np.ndarray, np.ndarray]:
     """The prior pose of a real target: the same error model as the renders (randomize.sample_prior), drawn
     from the seed (PRIOR_SEED, im_id, obj_id) so every run sees the same priors."""
-    from scene_server.control.randomize import RandomizationConfig, sample_prior
+    from keyloc.control.randomize import RandomizationConfig, sample_prior
 
     rng = np.random.default_rng(np.random.SeedSequence([PRIOR_SEED, int(im_id), int(obj_id)]))
     Rp, tp, _ = sample_prior(RandomizationConfig(), rng, np.asarray(R), np.asarray(t))
@@ -294,8 +294,8 @@ def real_targets(
     object per image), with keypoint ground truth for the points xyz: uv projected with the GT pose and vis from
     renders of the 8 annotated objects (bop_reader.render_visibility; "visible" is 4, unknown, there because the
     unannotated benchvise may hide a point)."""
-    from scene_server.control.bop_reader import Dataset, render_visibility
-    from scene_server.render import Renderer
+    from keyloc.formats.bop_reader import Dataset, render_visibility
+    from keyloc.render.renderer import Renderer
 
     root = lmo_root(shared)
     ds = Dataset(root, "test")

@@ -10,7 +10,7 @@ repository; shared/data/franka_panda/PROVENANCE.md), so every number is on synth
     python experiments/panda.py --merge --out DIR                                   # ... and the report
     python experiments/panda.py --smoke --out /tmp/x                                # ~30 s end to end (a test)
 
-Data: randomized frames of the URDF (scene_server/control/robot_generate.py): joints uniform within the limits,
+Data: randomized frames of the URDF (keyloc/control/robot_generate.py): joints uniform within the limits,
 camera 1.2-2.2 m around the base, procedural backgrounds, lights, distractors and occluders, collision meshes;
 rendered at 320x240 and fed to the networks at 128x96 (full image). Keypoints: DREAM's Panda set (7 joint
 origins). The FK prior of each frame comes from the error model below (measured joints and calibration error);
@@ -90,8 +90,8 @@ def parse_budget(text: str) -> float:
 
 
 def _robot():
-    from scene_server.generate.robot_keypoints import joint_origin_keypoints
-    from scene_server.robot import load_robot
+    from keyloc.generate.robot_keypoints import joint_origin_keypoints
+    from keyloc.robot import load_robot
 
     data = REPO.parent / "shared" / "data"
     if not (data / "franka_panda").is_dir():
@@ -101,7 +101,7 @@ def _robot():
 
 
 def gen_config(s: Setup):
-    from scene_server.control.robot_generate import RobotGenerateConfig
+    from keyloc.control.robot_generate import RobotGenerateConfig
 
     return RobotGenerateConfig(
         width=s.width, height=s.height, fx=s.focal, fy=s.focal, cx=(s.width - 1) / 2, cy=(s.height - 1) / 2,
@@ -141,8 +141,8 @@ def make_data(out: Path, s: Setup) -> dict[str, Path]:
 
 def render_data(out: Path, s: Setup) -> dict[str, Path]:
     """Render and save the frames (in the process that runs `--only data`)."""
-    from scene_server.control.robot_generate import render_robot_frame, sample_robot_frame
-    from scene_server.render import Renderer
+    from keyloc.control.robot_generate import render_robot_frame, sample_robot_frame
+    from keyloc.render.renderer import Renderer
 
     work = out / "work"
     work.mkdir(parents=True, exist_ok=True)
@@ -263,8 +263,8 @@ def run_net(net: str, out: Path, s: Setup, budget_s: float) -> Path:
 def _pnp_add(robot, kps, d: dict, uv: np.ndarray, cov: np.ndarray | None, width: int, height: int):
     """Per frame: camera-to-base by PnP from uv [F,K,2] (and cov for a weighted refinement) with the measured
     joints' FK; ADD (m) over the true joint origins; NaN where PnP fails or < 4 predictions are in the image."""
-    from scene_server.convert.keypoint_error import add_keypoints, in_frame_strict
-    from scene_server.convert.robot import camera_to_base, keypoints_in_base
+    from keyloc.convert.robot import camera_to_base, keypoints_in_base
+    from keyloc.score.keypoint_error import add_keypoints, in_frame_strict
 
     links, xyz = [k.link for k in kps], np.zeros((len(kps), 3))
     K = d["K"]
@@ -308,9 +308,9 @@ def _flat(a: np.ndarray, n: int) -> np.ndarray:
 
 def merge(out: Path, s: Setup) -> Path:
     """Score every finished piece and write report.md, report.json and the PNG figures into out."""
+    from keyloc.convert.robot import fuse
+    from keyloc.score import keypoint_error as KE
     from nn_server.uncertainty.calibration import fit_from_errors, observation_variance
-    from scene_server.convert import keypoint_error as KE
-    from scene_server.convert.robot import fuse
 
     work = out / "work"
     paths = make_data(out, s)
@@ -417,7 +417,7 @@ def machine() -> dict:
 def plots(out: Path, rep: dict) -> None:
     import matplotlib.pyplot as plt
 
-    from scene_server.convert.keypoint_error import ideal_precision_chi2
+    from keyloc.score.keypoint_error import ideal_precision_chi2
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, ys in rep["curves"]["pck"].items():

@@ -7,7 +7,7 @@ augment.warp (the same function that cuts crops from real images at inference, a
 the keypoints through A; so a crop of a composite equals, on the object's silhouette, a render with the crop's
 camera K' = [A; 0 0 1] K, and its labels equal that camera's projection (tests/test_composite.py).
 
-- Background: a procedural image made at the output size (scene_server.control.backgrounds' generators), or
+- Background: a procedural image made at the output size (keyloc.control.backgrounds' generators), or
   a crop of a photo from a PhotoBank (`--backgrounds DIR`), scaled and flipped at random.
 - Distractors (behind the object) and occluders (over it): random filled shapes (ellipses, polygons, bars) in a
   flat colour, a procedural texture or a photo patch; or, when other objects' pools are given, views of other
@@ -162,8 +162,8 @@ def image_region_mask(
 
 def procedural_background(rng: np.random.Generator, out_hw: tuple[int, int]) -> np.ndarray:
     """A procedural background made at the output size (solid, gradient, noise or texture)."""
-    from scene_server.control.backgrounds import procedural, sample_procedural_params
-    from scene_server.control.randomize import PROCEDURAL_KINDS
+    from keyloc.control.backgrounds import procedural, sample_procedural_params
+    from keyloc.control.randomize import PROCEDURAL_KINDS
 
     kind = PROCEDURAL_KINDS[int(rng.integers(len(PROCEDURAL_KINDS)))]
     params = sample_procedural_params(kind, rng)
@@ -214,7 +214,7 @@ class PhotoBank:
     side, then cropped at random. Raises ValueError naming the folder when it holds no readable image."""
 
     def __init__(self, folder: str, max_side: int = 640) -> None:
-        from scene_server.control.backgrounds import PHOTO_EXTENSIONS
+        from keyloc.control.backgrounds import PHOTO_EXTENSIONS
 
         self.folder = folder
         paths = []

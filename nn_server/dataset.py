@@ -1,6 +1,6 @@
 """Training samples from a keyloc or BOP dataset folder (layout in docs/formats.md), for offline training.
 
-Reading goes through the Control flow's reader (scene_server.control.bop_reader.Dataset), which converts BOP's mm
+Reading goes through the Control flow's reader (keyloc.formats.bop_reader.Dataset), which converts BOP's mm
 to metres at the boundary. Per annotated instance of the chosen object:
 - keypoints: scene_kp.json's uv/vis when present (keyloc datasets); otherwise the keypoint set
   (DIR/keypoints/obj_%06d.json, or a given file) projected with the GT pose, vis 4 "unknown" (0 outside the image);
@@ -28,7 +28,7 @@ import numpy as np
 from .trainer import VIS_OUTSIDE, VIS_UNKNOWN, Sample
 
 if TYPE_CHECKING:
-    from scene_server.control.bop_reader import Dataset
+    from keyloc.formats.bop_reader import Dataset
 
 
 @dataclass
@@ -78,7 +78,7 @@ def check_keypoint_set(
     """Refuse a given keypoint set that the dataset `ds` was not made with.
 
     `n_uv`: the number of keypoints in the dataset's scene_kp.json (None when it has none)."""
-    from scene_server.generate.keypoints_file import canonical_sha256
+    from keyloc.keypoints import canonical_sha256
 
     actual = canonical_sha256(kset.names, kset.xyz)
     if kset.sha256 != actual:
@@ -133,7 +133,7 @@ def index_dataset(
     one_per_image: bool = True,
 ) -> tuple[list[SampleRef], KeypointSet | None, int]:
     """(sample refs, keypoint set or None, obj_id) for every annotated instance of one object."""
-    from scene_server.control.bop_reader import Dataset
+    from keyloc.formats.bop_reader import Dataset
 
     ds = Dataset(root, split)
     frames = [ds.frame(s, i) for s, i in ds.frames()]

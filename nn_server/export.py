@@ -296,7 +296,7 @@ def manifest(model: TwoStage, opset: int, feature_channels: int, source: str | N
             "min_score": 0.0,
             "refine": bool(cfg.refine),
         },
-        # the checkpoint's fitted pose confidence (scene_server/convert/confidence.py), null when none was fitted
+        # the checkpoint's fitted pose confidence (keyloc/convert/confidence.py), null when none was fitted
         "pose_confidence": model.kp.calibration.get("pose_confidence"),
     }
 

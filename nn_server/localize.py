@@ -3,10 +3,10 @@
 At CPU resolutions a full-image keypoint network cannot find a 40 px object in a 640x480 photo (the object is a
 few heatmap cells). The localiser is a small hourglass (nn_server.nets.hourglass through nn_server.trainer, in
 "full" mode at low resolution) trained on renders to put heatmaps on 9 *box points* of the object: the centre of
-its bounding sphere and the 8 corners of its model-frame box (scene_server.convert.crop). At inference:
+its bounding sphere and the 8 corners of its model-frame box (keyloc.convert.crop). At inference:
 
 1. one pass on the downscaled full image gives the 9 points (image px) and their heatmap peaks (scores);
-2. RANSAC EPnP (scene_server.convert.pnp) on the points gives a coarse pose; its bounding-sphere box
+2. RANSAC EPnP (keyloc.convert.pnp) on the points gives a coarse pose; its bounding-sphere box
    (crop.box_from_pose) is the region, when the pose is plausible (in front of the camera, within the trained
    distance range, box centre near the detected centre);
 3. otherwise the box is centred on the detected centre with half-size median(‖corner − centre‖) / 0.8
@@ -151,8 +151,8 @@ def localize(
 ) -> Localization:
     """The crop region of the object in `image` (module doc). points_m: localizer_points (model frame, m);
     radius_m: the bounding sphere's radius; distance_range_m: plausible camera distances of the coarse pose."""
-    from scene_server.convert.crop import box_from_centre, box_from_pose
-    from scene_server.convert.pnp import solve_pnp
+    from keyloc.convert.crop import box_from_centre, box_from_pose
+    from keyloc.convert.pnp import solve_pnp
 
     r = trainer.predict_arrays(image)
     uv, score = r["uv"], r["score"]

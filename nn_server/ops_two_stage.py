@@ -65,7 +65,7 @@ TS = TwoStageState()
 
 def model_from_config(cfg: dict) -> TwoStage:
     """A fresh two-stage model from load's `config` with kind "two_stage" (PROTOCOL.md, load)."""
-    from scene_server.generate.keypoints_file import KeypointFileError, from_json
+    from keyloc.keypoints import KeypointFileError, from_json
 
     kp = cfg.get("keypoints")
     if not isinstance(kp, dict):
@@ -137,7 +137,7 @@ def handle_train_start(args: dict, buffers: dict) -> tuple[dict, dict]:
         if backgrounds is not None:
             backgrounds = V.get_str(args, "backgrounds")
         if source == "pool":
-            from scene_server.control.pool_format import PoolError
+            from keyloc.formats.pool import PoolError
 
             path = V.get_str(args, "pool")
             try:
@@ -246,7 +246,7 @@ def stream_status() -> dict | None:
 
 def view_from_args(args: dict, buffers: dict, k: int):
     """A PoolView from a train_frame with kind "view" (PROTOCOL.md)."""
-    from scene_server.control.pool_format import PoolView
+    from keyloc.formats.pool import PoolView
 
     rgba = V.get_array(buffers, "rgba", ("uint8",), (None, None, 4))
     origin = V.get_matrix(args, "origin", (2,))

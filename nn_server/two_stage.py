@@ -17,7 +17,7 @@ Keypoints: the crop network's spatial softmax per keypoint, decoded by `decoder`
 chosen on a validation split), with MC dropout (t passes of the network's head, nn_server.uncertainty) and the
 covariance of the mixture of the t softmaxes (uncertainty/covariance.softmax_mixture), times a calibrated scale.
 
-Training data are pool views (scene_server/control/pool_format.py) composited by nn_server/composite.py: each
+Training data are pool views (keyloc/formats/pool.py) composited by nn_server/composite.py: each
 draw gives a new background, new clutter and a new crop jitter.
 
 Checkpoint: one `keyloc.ckpt` v1 file, the keypoint stage's checkpoint (so every v1 reader still finds a
@@ -72,8 +72,8 @@ def box_from_centre_size(u: float, v: float, w: float, h: float) -> np.ndarray:
 
 
 def box_from_pose(hull_m: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray | None:
-    """scene_server.convert.crop.box_from_hull (kept under this name for callers of this module)."""
-    from scene_server.convert.crop import box_from_hull
+    """keyloc.convert.crop.box_from_hull (kept under this name for callers of this module)."""
+    from keyloc.convert.crop import box_from_hull
 
     return box_from_hull(hull_m, K, R, t)
 

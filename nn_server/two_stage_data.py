@@ -160,14 +160,14 @@ class Sampler:
 
 
 class PoolViews:
-    """Views of a pool on disk (scene_server.control.pool_format.Pool), with an LRU of decoded views."""
+    """Views of a pool on disk (keyloc.formats.pool.Pool), with an LRU of decoded views."""
 
     def __init__(self, path: str, keypoints_sha256: str | None = None, cache: int = 512) -> None:
-        from scene_server.control.pool_format import Pool
+        from keyloc.formats.pool import Pool
 
         self.pool = Pool(path, keypoints_sha256=keypoints_sha256)
         if len(self.pool) == 0:
-            from scene_server.control.pool_format import PoolError
+            from keyloc.formats.pool import PoolError
 
             raise PoolError(f"{path}: the pool holds no finished view yet")
         self._cache: OrderedDict[int, object] = OrderedDict()

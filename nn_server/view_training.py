@@ -1,6 +1,6 @@
 """Training the two-stage estimator from views: where the views come from, and the streaming bookkeeping.
 
-Sources (both hand out scene_server.control.pool_format.PoolView objects):
+Sources (both hand out keyloc.formats.pool.PoolView objects):
 - PoolViews: a pool on disk, read lazily (PNG patches memory-mapped, decoded on use, a small LRU of decoded
   views);
 - RingViews: views streamed by scene services (train_frame with kind "view"), a bounded ring; each frame id is

@@ -12,11 +12,11 @@ import os
 
 from protocol import keyloc_version
 from protocol.service import Service
-
-from .control import ops as control_ops
-from .convert import pnp_ops, score_ops
-from .generate import ops as generate_ops
-from .state import SceneState
+from scene_server import ops_control as control_ops
+from scene_server import ops_convert as pnp_ops
+from scene_server import ops_generate as generate_ops
+from scene_server import ops_score as score_ops
+from scene_server.state import SceneState
 
 DEFAULT_BIND = "tcp://127.0.0.1:5555"
 # Each flow registers its ops from its own module, in data-flow order.

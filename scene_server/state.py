@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 @dataclass
 class SceneState:
-    # mesh_id -> the Generate flow's loaded-mesh object (see scene_server/mesh.py)
+    # mesh_id -> the Generate flow's loaded-mesh object (see keyloc/mesh.py)
     meshes: dict[str, object] = field(default_factory=dict)
     # anything else a flow needs to keep (a renderer, caches), keyed by the flow's own names
     extras: dict[str, object] = field(default_factory=dict)

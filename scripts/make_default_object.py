@@ -1,6 +1,6 @@
 """Make keyloc's bundled default object and default camera, deterministically from a fixed seed.
 
-    python scripts/make_default_object.py [--out scene_server/assets] [--seed 2026]
+    python scripts/make_default_object.py [--out keyloc/assets.py] [--seed 2026]
 
 Writes `default_object/default_object.{obj,mtl,png}`, `default_object/LICENSE` and `default_camera.json` under
 --out. Running it again with the same seed rewrites the same bytes (tests/test_default_object.py checks this), so
@@ -327,7 +327,7 @@ def make(out: str | Path, seed: int = SEED) -> dict[str, Path]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "scene_server" / "assets"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "keyloc" / "assets"))
     ap.add_argument("--seed", type=int, default=SEED)
     args = ap.parse_args(argv)
     for path in make(args.out, args.seed).values():

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from scene_server.control.randomize import RandomizationConfig
+from keyloc.control.randomize import RandomizationConfig
 
 
 def two_box_mesh() -> trimesh.Trimesh:
@@ -27,7 +27,7 @@ def two_box_mesh() -> trimesh.Trimesh:
 
 def write_object(tmp: Path, n_kp: int = 24, seed: int = 3) -> tuple[Path, Path, np.ndarray]:
     """The test mesh as PLY (metres) and a keypoint-set file of n_kp surface points. Returns paths and xyz."""
-    from scene_server.mesh import load_mesh
+    from keyloc.mesh import load_mesh
 
     tmp.mkdir(parents=True, exist_ok=True)
     mesh = two_box_mesh()
@@ -41,7 +41,7 @@ def write_object(tmp: Path, n_kp: int = 24, seed: int = 3) -> tuple[Path, Path, 
 
 def write_keypoints(path: Path, lm, pts: np.ndarray, seed: int = 0) -> Path:
     """A keypoint-set file (keyloc.keypoints v1, canonical hash) of points on a LoadedMesh."""
-    from scene_server.generate.keypoints_file import canonical_sha256
+    from keyloc.keypoints import canonical_sha256
 
     names = [f"kp{i:02d}" for i in range(len(pts))]
     kp = {

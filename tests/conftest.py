@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-import torch  # noqa: F401  (before any GL context: see scene_server/gl.py, preload_torch_compiler)
+import torch  # noqa: F401  (before any GL context: see keyloc/render/gl.py, preload_torch_compiler)
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -22,9 +22,9 @@ import pytest
 from clients.annotate.server import make_server, serve_in_thread
 from clients.annotate.session import Session
 from clients.annotate.view import rot_x, rot_y
+from keyloc.keypoints import load_keypoints
+from keyloc.mesh import load_mesh
 from protocol.client import Client, ServiceTimeout
-from scene_server.generate.keypoints_file import load_keypoints
-from scene_server.mesh import load_mesh
 from tests.conftest import REPO
 
 CHROMIUM = "/usr/bin/chromium"

@@ -6,14 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scene_server.assets import default_object_path
+from keyloc.assets import default_object_path
 
 
 @pytest.fixture(scope="module")
 def views():
-    from scene_server.control.pool import ViewRenderer
-    from scene_server.control.randomize import RandomizationConfig, for_mesh
-    from scene_server.mesh import load_mesh
+    from keyloc.control.pool import ViewRenderer
+    from keyloc.control.randomize import RandomizationConfig, for_mesh
+    from keyloc.mesh import load_mesh
 
     lm = load_mesh(default_object_path(), "m")
     cfg = for_mesh(
@@ -29,10 +29,10 @@ def views():
 
 
 def test_a_shifted_crop_at_scale_one_equals_a_render_with_the_crops_camera(views):
+    from keyloc.control.groundtruth import frame_lights
+    from keyloc.control.randomize import sample_frame
+    from keyloc.render.renderer import Renderer, SceneObject
     from nn_server.composite import Backdrops, composite
-    from scene_server.control.groundtruth import frame_lights
-    from scene_server.control.randomize import sample_frame
-    from scene_server.render import Renderer, SceneObject
 
     lm, cfg, kp, vs = views
     rng = np.random.default_rng(0)
@@ -40,7 +40,7 @@ def test_a_shifted_crop_at_scale_one_equals_a_render_with_the_crops_camera(views
     with Renderer(256, 256) as r:
         for v in vs[:6]:
             # a 256x256 crop whose top-left corner is a whole pixel (x0, y0) of the full image, on llvmpipe's
-            # 64-px tile grid of that image (see scene_server/control/pool.py)
+            # 64-px tile grid of that image (see keyloc/control/pool.py)
             c = (v.box[:2] + v.box[2:]) / 2
             x0 = int(64 * round((c[0] - 128) / 64))
             y0 = 480 - 256 - int(64 * round((480 - c[1] - 128) / 64))

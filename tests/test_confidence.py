@@ -1,4 +1,4 @@
-"""The pose confidence (scene_server/convert/confidence.py): the χ² of a known residual by hand, uniform p-values
+"""The pose confidence (keyloc/convert/confidence.py): the χ² of a known residual by hand, uniform p-values
 under the Gaussian model (and not with the wrong dof or without the inverse covariance), keypoints that do not
 fit one pose are flagged, a fitted threshold holds its false-alarm rate on fresh draws, the ROC by hand, bad
 parameters name their field, and the predict result over the real sockets carries the stored confidence."""
@@ -13,8 +13,8 @@ from scipy.special import ndtr
 from scipy.stats import chi2 as chi2_dist
 from scipy.stats import kstest, norm
 
-from scene_server.convert import confidence as C
-from scene_server.convert.refine import so3_exp
+from keyloc.convert import confidence as C
+from keyloc.convert.refine import so3_exp
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 480.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -182,9 +182,9 @@ def test_the_roc_curve_by_hand():
 
 
 def test_the_evaluation_counts_wrong_poses_flagged_and_correct_kept():
-    from scene_server.convert.evaluate import ObjectModel, Run, TargetRecord, confidence_aggregates, redecide
-    from scene_server.convert.recall import Model
-    from scene_server.convert.symmetry import identity_only
+    from keyloc.convert.symmetry import identity_only
+    from keyloc.score.evaluate import ObjectModel, Run, TargetRecord, confidence_aggregates, redecide
+    from keyloc.score.recall import Model
 
     pts = np.random.default_rng(0).uniform(-0.05, 0.05, (50, 3))
     d = float(np.linalg.norm(pts[:, None] - pts[None], axis=2).max())
@@ -294,7 +294,7 @@ def test_bad_logistic_vectors_name_their_field():
 
 def test_validation_records_are_rescaled_to_the_new_calibration_before_the_fit():
     from clients.two_stage_settings import records_statistics
-    from scene_server.convert.pose_error import model_diameter
+    from keyloc.score.pose_error import model_diameter
 
     rng = np.random.default_rng(5)
     records, truth = [], []
@@ -324,13 +324,13 @@ def test_the_predict_result_over_the_sockets_carries_the_stored_confidence(
     tmp_path, scene_service, nn_service
 ):
     from clients.cmd_evaluate import store_pose_confidence
+    from clients.predictor import PredictConfig, Predictor, load_keypoint_set, pose_statistics
     from clients.stream import object_geometry
+    from keyloc.assets import default_object_path
+    from keyloc.camera import Camera
+    from keyloc.mesh import load_mesh
     from nn_server import checkpoint as CK
     from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
-    from scene_server.assets import default_object_path
-    from scene_server.camera import Camera
-    from scene_server.convert.pipeline import PredictConfig, Predictor, load_keypoint_set, pose_statistics
-    from scene_server.mesh import load_mesh
     from tests._control_common import write_keypoints
 
     lm = load_mesh(default_object_path(), "m")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scene_server.control.bop_reader import (
+from keyloc.formats.bop_reader import (
     VIS_UNKNOWN,
     VIS_VISIBLE,
     Dataset,
@@ -25,7 +25,7 @@ def lmo(shared_data):
 
 @pytest.fixture(scope="module")
 def lmo_meshes(lmo):
-    from scene_server.mesh import load_mesh
+    from keyloc.mesh import load_mesh
 
     return {obj_id: load_mesh(lmo.model_path(obj_id), "mm").mesh for obj_id in lmo.obj_ids()}
 
@@ -46,7 +46,7 @@ def test_lmo_projected_model_box_matches_bbox_obj(lmo, lmo_meshes):
 
 
 def test_lmo_visibility_is_unknown_unless_renders_decide(lmo, lmo_meshes, shared_data):
-    from scene_server.render import Renderer
+    from keyloc.render.renderer import Renderer
 
     kps = load_semantic_keypoints(shared_data / "lmo_bop_subset" / "kpts3d_semantic_keypoints.json")
     kps = {k: v for k, v in kps.items() if k in lmo_meshes}
@@ -69,8 +69,8 @@ def test_lmo_visibility_is_unknown_unless_renders_decide(lmo, lmo_meshes, shared
 def test_textured_model_ply_carries_texture_file(shared_data, tmp_path):
     import trimesh
 
-    from scene_server.control.bop_writer import write_model_ply
-    from scene_server.mesh import load_mesh
+    from keyloc.formats.bop_writer import write_model_ply
+    from keyloc.mesh import load_mesh
 
     src = shared_data / "pyrender_models"
     obj = next(iter(sorted(src.rglob("*.obj"))), None)

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from _control_common import small_config, write_object
 
-from scene_server.control.bop_reader import Dataset
-from scene_server.control.bop_writer import RECORDS_DIR
-from scene_server.control.generate import GenerateError, generate
-from scene_server.control.randomize import for_mesh, sample_frame
-from scene_server.mesh import load_mesh
+from keyloc.control.generate import GenerateError, generate
+from keyloc.control.randomize import for_mesh, sample_frame
+from keyloc.formats.bop_reader import Dataset
+from keyloc.formats.bop_writer import RECORDS_DIR
+from keyloc.mesh import load_mesh
 
 REPO = Path(__file__).resolve().parents[1]
 N = 8
@@ -104,8 +104,8 @@ def test_depth_png_holds_tenth_millimetres(inputs, reference):
     lm = load_mesh(inputs["mesh"], "m")
     cfg = for_mesh(inputs["config"], lm.mesh)
     p = sample_frame(cfg, SEED, 0)
-    from scene_server.control.groundtruth import render_frame
-    from scene_server.render import Renderer
+    from keyloc.control.groundtruth import render_frame
+    from keyloc.render.renderer import Renderer
 
     with Renderer(320, 240) as r:
         gt = render_frame(r, p, lm.mesh, inputs["xyz"])
@@ -247,7 +247,7 @@ def test_unfinished_frame_is_not_listed(inputs, reference, tmp_path):
     shutil.copytree(reference, out)
     # a frame whose images exist but whose record does not (killed between the two): not valid
     (out / "train" / "000000" / RECORDS_DIR / "000005.json").unlink()
-    from scene_server.control.bop_writer import DatasetWriter
+    from keyloc.formats.bop_writer import DatasetWriter
 
     DatasetWriter(out).rebuild_scene(0)
     ds = Dataset(out)
@@ -257,7 +257,7 @@ def test_unfinished_frame_is_not_listed(inputs, reference, tmp_path):
 
 
 def test_stream_mixes_in_saved_frames_by_seed_and_index(inputs, reference):
-    from scene_server.control.feeder import mix_source, mixed_frame
+    from scene_server.feeder import mix_source, mixed_frame
 
     mix = mix_source(str(reference), 0.4)
     xyz = inputs["xyz"]

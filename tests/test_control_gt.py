@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from _control_common import small_config, write_object
 
-from scene_server.control.groundtruth import render_frame
-from scene_server.control.randomize import for_mesh, sample_frame
-from scene_server.mesh import load_mesh
+from keyloc.control.groundtruth import render_frame
+from keyloc.control.randomize import for_mesh, sample_frame
+from keyloc.mesh import load_mesh
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +21,7 @@ def obj(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def renderer():
-    from scene_server.render import Renderer
+    from keyloc.render.renderer import Renderer
 
     r = Renderer(320, 240)
     yield r
@@ -146,7 +146,7 @@ def test_truncated_object_box_extends_beyond_the_image(obj, renderer):
     p = dataclasses.replace(p, t=t.tolist())
     f = render_frame(renderer, p, mesh, xyz)
     inst = f.instances[0]
-    from scene_server.camera import project
+    from keyloc.camera import project
 
     uv, _ = project(np.asarray(mesh.vertices), K, R, t)
     assert inst.bbox_obj[0] < 0 and abs(inst.bbox_obj[0] - uv[:, 0].min()) < 1.5

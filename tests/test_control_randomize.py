@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from scene_server.control import backgrounds as B
-from scene_server.control.randomize import FrameParams, RandomizationConfig, sample_frame
+from keyloc.control import backgrounds as B
+from keyloc.control.randomize import FrameParams, RandomizationConfig, sample_frame
 
 
 def _cfg(**kw) -> RandomizationConfig:
@@ -114,8 +114,8 @@ def test_render_workers_never_import_torch():
     import sys
 
     code = (
-        "import sys, scene_server.control.generate as g, scene_server.control.groundtruth, clients.stream, "
-        "scene_server.render, scene_server.control.bop_writer, scene_server.control.bop_reader; "
+        "import sys, keyloc.control.generate as g, keyloc.control.groundtruth, clients.stream, "
+        "keyloc.render.renderer, keyloc.formats.bop_writer, keyloc.formats.bop_reader; "
         "sys.exit(1 if 'torch' in sys.modules else 0)"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -123,7 +123,7 @@ def test_render_workers_never_import_torch():
 
 
 def test_a_smaller_image_scales_the_default_camera(tmp_path):
-    from scene_server.control.generate import config_from_file
+    from keyloc.control.generate import config_from_file
 
     cfg = config_from_file(None, width=320, height=240)
     assert (cfg.fx, cfg.fy) == pytest.approx((572.4114 / 2, 573.57043 / 2))

@@ -51,10 +51,10 @@ def obj(tmp_path_factory):
 
 
 def _frames(mesh, xyz, cfg, seed, n):
-    from scene_server.control.groundtruth import render_frame
-    from scene_server.control.randomize import for_mesh, sample_frame
-    from scene_server.mesh import load_mesh
-    from scene_server.render import Renderer
+    from keyloc.control.groundtruth import render_frame
+    from keyloc.control.randomize import for_mesh, sample_frame
+    from keyloc.mesh import load_mesh
+    from keyloc.render.renderer import Renderer
 
     lm = load_mesh(mesh, "m")
     c = for_mesh(cfg, lm.mesh)

@@ -14,11 +14,11 @@ import pytest
 import torchvision.models  # noqa: F401  before any EGL context: importing it (triton) after one segfaults
 import trimesh
 
-from scene_server.convert import pose_error as pe
-from scene_server.convert.bop_csv import read_bop_csv
-from scene_server.convert.pnp import solve_pnp
-from scene_server.convert.recall import Model, average_recall, load_bop_scene
-from scene_server.convert.symmetry import identity_only
+from keyloc.convert.pnp import solve_pnp
+from keyloc.convert.symmetry import identity_only
+from keyloc.formats.bop_csv import read_bop_csv
+from keyloc.score import pose_error as pe
+from keyloc.score.recall import Model, average_recall, load_bop_scene
 from tests.conftest import REPO
 
 CAM = {"K": [[140.0, 0.0, 63.5], [0.0, 140.0, 47.5], [0.0, 0.0, 1.0]], "width": 128, "height": 96}
@@ -45,8 +45,8 @@ def _asymmetric_object() -> trimesh.Trimesh:
 
 
 def _keypoint_file(path: Path, mesh_path: Path, xyz: np.ndarray, units: str, source: str) -> Path:
-    from scene_server.generate.keypoints_file import Keypoint, KeypointSet, MeshRef, save_keypoints
-    from scene_server.mesh import load_mesh
+    from keyloc.keypoints import Keypoint, KeypointSet, MeshRef, save_keypoints
+    from keyloc.mesh import load_mesh
 
     lm = load_mesh(mesh_path, units)
     kps = [Keypoint(f"kp{i:02d}", [float(c) for c in p], None, source) for i, p in enumerate(xyz)]
@@ -57,9 +57,9 @@ def _train_tiny(dataset: Path, split: str, kp_path: Path, out: Path, steps: int,
     """A 16-feature, depth-2 hourglass trained for a few steps on the dataset's frames (in-process trainer)."""
     import torch
 
+    from keyloc.formats.bop_reader import Dataset
+    from keyloc.keypoints import load_keypoints
     from nn_server.trainer import InputConfig, Sample, TrainConfig, Trainer
-    from scene_server.control.bop_reader import Dataset
-    from scene_server.generate.keypoints_file import load_keypoints
 
     torch.set_num_threads(1)
     ks = load_keypoints(kp_path)
@@ -80,8 +80,8 @@ def _train_tiny(dataset: Path, split: str, kp_path: Path, out: Path, steps: int,
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    from scene_server.control.generate import generate
-    from scene_server.control.randomize import RandomizationConfig
+    from keyloc.control.generate import generate
+    from keyloc.control.randomize import RandomizationConfig
 
     tmp = tmp_path_factory.mktemp("convert_e2e")
     mesh_path = tmp / "object.ply"
@@ -121,7 +121,7 @@ def test_predict_json_writes_the_contract_result_and_an_overlay(tiny, scene_serv
     # the pose is the PnP of the returned keypoints: solve them here and compare
     uv = np.array([k["uv"] for k in result["keypoints"]])
     cov = np.array([k["cov"] for k in result["keypoints"]])
-    from scene_server.generate.keypoints_file import load_keypoints
+    from keyloc.keypoints import load_keypoints
 
     ref = solve_pnp(load_keypoints(tiny["kp"]).xyz, uv, np.array(CAM["K"]), cov=cov)
     np.testing.assert_allclose(pose["R"], ref.R, atol=1e-9)
@@ -218,7 +218,7 @@ def test_predict_with_a_distorted_camera_undistorts_the_photo_first(tmp_path, sc
     from _strong_kite import train_kite_net
     from nn_synth import SHAPE, synth_frames
 
-    from scene_server.generate.keypoints_file import load_keypoints
+    from keyloc.keypoints import load_keypoints
 
     xyz = np.column_stack([SHAPE * 0.05, np.zeros(4)])  # the kite, flat, 10 cm across (m)
     trimesh.Trimesh(xyz, [[0, 1, 2], [0, 2, 3]]).export(tmp_path / "kite.ply")
@@ -253,7 +253,7 @@ def test_predict_with_a_distorted_camera_undistorts_the_photo_first(tmp_path, sc
 
 def test_predict_with_a_prior_and_no_usable_keypoints_reports_no_pose(tiny, scene_service, nn_service):
     tmp = tiny["dir"]
-    from scene_server.control.bop_reader import Dataset
+    from keyloc.formats.bop_reader import Dataset
 
     ds = Dataset(tiny["ds"], "test")
     fr = ds.frame(*ds.frames()[2])
@@ -282,8 +282,8 @@ LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 
 def test_predict_on_the_real_linemod_cat_photo_writes_its_overlay(
     shared_data, tmp_path, scene_service, nn_service
 ):
-    from scene_server.control.generate import generate
-    from scene_server.control.randomize import RandomizationConfig
+    from keyloc.control.generate import generate
+    from keyloc.control.randomize import RandomizationConfig
 
     demo = shared_data / "pvnet_cat_demo"
     mesh_path = shared_data / "lmo_bop_subset" / "models" / "obj_000006.ply"

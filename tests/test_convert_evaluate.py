@@ -9,9 +9,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from scene_server.convert import keypoint_error as ke
-from scene_server.convert import pose_error as pe
-from scene_server.convert.evaluate import (
+from keyloc.convert.pnp import solve_pnp
+from keyloc.convert.refine import so3_exp
+from keyloc.convert.symmetry import identity_only
+from keyloc.score import keypoint_error as ke
+from keyloc.score import pose_error as pe
+from keyloc.score.evaluate import (
     ObjectModel,
     Run,
     TargetRecord,
@@ -19,10 +22,7 @@ from scene_server.convert.evaluate import (
     bop_estimates,
     write_outputs,
 )
-from scene_server.convert.pnp import solve_pnp
-from scene_server.convert.recall import BopScene, GtInstance, Model, average_recall
-from scene_server.convert.refine import so3_exp
-from scene_server.convert.symmetry import identity_only
+from keyloc.score.recall import BopScene, GtInstance, Model, average_recall
 
 K = np.array([[500.0, 0.0, 160.0], [0.0, 500.0, 120.0], [0.0, 0.0, 1.0]])
 W, H = 320, 240

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from scene_server.convert.pipeline import (
+from clients.predictor import (
     COV_FLOOR_PX2,
     KeypointSet,
     PnPSpec,
@@ -15,8 +15,8 @@ from scene_server.convert.pipeline import (
     load_keypoint_set,
     load_prior,
 )
-from scene_server.generate.keypoints_file import Keypoint, MeshRef, save_keypoints
-from scene_server.generate.keypoints_file import KeypointSet as FileSet
+from keyloc.keypoints import Keypoint, MeshRef, save_keypoints
+from keyloc.keypoints import KeypointSet as FileSet
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 

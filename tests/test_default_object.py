@@ -12,9 +12,9 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from scene_server.assets import ASSETS_DIR, default_camera_path, default_object_path
-from scene_server.camera import load_camera
-from scene_server.mesh import load_mesh
+from keyloc.assets import ASSETS_DIR, default_camera_path, default_object_path
+from keyloc.camera import load_camera
+from keyloc.mesh import load_mesh
 
 REPO = Path(__file__).resolve().parents[1]
 

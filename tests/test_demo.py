@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scene_server.control.bop_reader import Dataset
+from keyloc.formats.bop_reader import Dataset
 
 REPO = Path(__file__).resolve().parents[1]
 ARTEFACTS = (
@@ -104,7 +104,7 @@ def _per_keypoint(out: Path):
 
 def test_the_model_beats_predictors_that_ignore_the_image(demo_run):
     out, _ = demo_run
-    from scene_server.control.pool_format import Pool
+    from keyloc.formats.pool import Pool
 
     err, _, uv_gt, vis = _per_keypoint(out)
     inframe = vis != 0

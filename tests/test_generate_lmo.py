@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from scene_server.mesh import load_mesh
-from scene_server.render import Renderer, SceneObject
+from keyloc.mesh import load_mesh
+from keyloc.render.renderer import Renderer, SceneObject
 
 IMAGES = ("3", "47", "243", "258", "277", "503", "535", "756", "769", "968")  # spread over the sequence
 

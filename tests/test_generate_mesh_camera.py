@@ -11,7 +11,7 @@ import pytest
 import trimesh
 from generate_fixtures import K_ASYM, textured_box
 
-from scene_server.camera import (
+from keyloc.camera import (
     Camera,
     CameraFileError,
     distort_points,
@@ -20,7 +20,7 @@ from scene_server.camera import (
     undistort_image,
     undistort_points,
 )
-from scene_server.mesh import MeshLoadError, exact_diameter, load_mesh
+from keyloc.mesh import MeshLoadError, exact_diameter, load_mesh
 
 # ------------------------------------------------------------------------------------------------ projection
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from generate_fixtures import K_ASYM, textured_box
 
+from keyloc.keypoints import from_json, surface_distance
+from keyloc.mesh import load_mesh
 from protocol.client import Client
 from protocol.errors import RemoteError
-from scene_server.generate.keypoints_file import from_json, surface_distance
-from scene_server.mesh import load_mesh
 
 R0 = np.eye(3)
 T0 = np.array([0.0, 0.0, 0.7])

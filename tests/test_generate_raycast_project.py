@@ -8,8 +8,8 @@ import trimesh
 from generate_fixtures import K_ASYM, rot, square_plane, textured_box
 from scipy import ndimage
 
-from scene_server.camera import pixel_rays
-from scene_server.generate.project import (
+from keyloc.camera import pixel_rays
+from keyloc.generate.project import (
     VIS_OCCLUDED,
     VIS_OUTSIDE,
     VIS_SELF_OCCLUDED,
@@ -17,8 +17,8 @@ from scene_server.generate.project import (
     VIS_VISIBLE,
     project_keypoints,
 )
-from scene_server.generate.raycast import raycast
-from scene_server.render import Renderer, SceneObject
+from keyloc.generate.raycast import raycast
+from keyloc.render.renderer import Renderer, SceneObject
 
 W, H = 640, 480
 EXT = np.array([0.2, 0.15, 0.1])

@@ -12,8 +12,8 @@ import pytest
 from generate_fixtures import K_ASYM, rot, square_plane, textured_box
 from scipy import ndimage
 
-from scene_server import gl
-from scene_server.render import Light, Renderer, SceneObject
+from keyloc.render import gl
+from keyloc.render.renderer import Light, Renderer, SceneObject
 
 W, H = 640, 480
 DEPTH_TOL = 5e-6  # 24-bit depth precision at 1 m (the renderer fits znear/zfar to the scene: ~1e-7 here)
@@ -169,7 +169,7 @@ _OSMESA_SCRIPT = r"""
 import numpy as np, sys
 sys.path.insert(0, sys.argv[1])
 from generate_fixtures import K_ASYM, rot, square_plane
-from scene_server.render import Renderer, SceneObject
+from keyloc.render.renderer import Renderer, SceneObject
 import os
 assert os.environ["PYOPENGL_PLATFORM"] == "osmesa"
 R, t = rot("x", 30.0), np.array([0.0, 0.0, 1.0])

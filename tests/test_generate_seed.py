@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from generate_fixtures import textured_box
 
-from scene_server.generate.keypoints_file import (
+from keyloc.generate.seed import import_keypoints, read_kpts3d_json, seed_keypoints
+from keyloc.keypoints import (
     KeypointFileError,
     canonical_sha256,
     from_json,
@@ -17,9 +18,8 @@ from scene_server.generate.keypoints_file import (
     save_keypoints,
     surface_distance,
 )
-from scene_server.generate.seed import import_keypoints, read_kpts3d_json, seed_keypoints
-from scene_server.mesh import load_mesh
-from scene_server.render import Renderer
+from keyloc.mesh import load_mesh
+from keyloc.render.renderer import Renderer
 
 N = 12
 VIEWS = 6  # enough views for a box; keeps the detector seeders within the test budget
@@ -77,7 +77,7 @@ def test_fps_spreads_points_at_least_1_5x_farther_than_random(box_mesh):
 
 
 def test_impossible_spacing_is_an_error(box_mesh):
-    from scene_server.generate.seed import SeedError
+    from keyloc.generate.seed import SeedError
 
     with pytest.raises(SeedError, match="spacing"):
         seed_keypoints(box_mesh, "random", N, seed=0, views=VIEWS, min_spacing_m=box_mesh.diameter)
@@ -212,7 +212,7 @@ def test_keyloc_seed_force_accepts_the_implausible_size(millimetre_box, tmp_path
 
 
 def test_the_plausible_range_is_stated_once_in_mesh_py():
-    from scene_server import mesh
+    from keyloc import mesh
 
     assert mesh.PLAUSIBLE_DIAMETER_M == (1e-3, 20.0)
     assert mesh.implausible_size(0.999e-3, "m") and mesh.implausible_size(20.001, "m")
@@ -240,7 +240,7 @@ def test_detector_picks_span_at_least_half_the_diameter_on_a_real_object(lmo_dri
 
 
 def test_keypoint_spread_reports_span_and_rms_radius():
-    from scene_server.generate.seed import keypoint_spread
+    from keyloc.generate.seed import keypoint_spread
 
     xyz = np.array([[0.0, 0, 0], [0.3, 0, 0], [0.0, 0.4, 0], [0.3, 0.4, 0]])  # a 0.3 x 0.4 m rectangle
     s = keypoint_spread(xyz, diameter=1.0)

@@ -1,4 +1,4 @@
-"""A process that uses torch can render and then train: without scene_server.gl.preload_torch_compiler the first
+"""A process that uses torch can render and then train: without keyloc.render.gl.preload_torch_compiler the first
 optimizer step after a GL context segfaults (two LLVMs: Mesa's llvmpipe and triton's)."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from tests.conftest import REPO
 
 SCRIPT = """
 import numpy as np, torch, trimesh
-from scene_server.render import Renderer, SceneObject
+from keyloc.render.renderer import Renderer, SceneObject
 K = np.array([[60.0, 0, 31.5], [0, 60.0, 31.5], [0, 0, 1]])
 with Renderer(64, 64) as r:
     depth = r.render([SceneObject(trimesh.creation.box((0.1, 0.1, 0.1)), np.eye(3), np.array([0, 0, 0.5]))], K).depth

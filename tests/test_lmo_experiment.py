@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scene_server.convert.crop import (
+from keyloc.convert.crop import (
     bounding_sphere,
     box_corners,
     box_from_points,

@@ -5,8 +5,8 @@ import json
 import numpy as np
 from nn_synth import synth_frames, write_dataset
 
+from keyloc.keypoints import canonical_sha256
 from nn_server.dataset import DatasetSamples, index_dataset
-from scene_server.generate.keypoints_file import canonical_sha256
 
 
 def test_keyloc_dataset_samples_come_back_as_written(tmp_path):

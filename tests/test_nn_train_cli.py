@@ -118,7 +118,7 @@ def hashed_dataset(tmp_path_factory):
     """The synthetic dataset with a keypoint-set file whose sha256 is its real canonical hash."""
     import json
 
-    from scene_server.generate.keypoints_file import canonical_sha256
+    from keyloc.keypoints import canonical_sha256
 
     root = write_dataset(tmp_path_factory.mktemp("hashed"), synth_frames(6, seed=2))
     path = root / "keypoints" / "obj_000001.json"
@@ -194,7 +194,7 @@ def test_a_checkpoint_holding_python_objects_is_refused_without_weights_only_adv
 
 
 def test_train_keypoints_of_another_set_is_refused(hashed_dataset, tmp_path, capsys):
-    from scene_server.generate.keypoints_file import canonical_sha256
+    from keyloc.keypoints import canonical_sha256
 
     def shift(d):
         for k in d["keypoints"]:

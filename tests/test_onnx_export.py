@@ -92,13 +92,13 @@ def fitted(tmp_path_factory):
     """Four 320x240 renders of the bundled object (PNG + camera), its keypoint set, a fitted and calibrated
     two-stage checkpoint and its `keyloc export` folder."""
     from clients.cli import main
+    from clients.predictor import load_keypoint_set
+    from keyloc.assets import default_object_path
+    from keyloc.control.groundtruth import render_frame
+    from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame
+    from keyloc.mesh import load_mesh
+    from keyloc.render.renderer import Renderer
     from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
-    from scene_server.assets import default_object_path
-    from scene_server.control.groundtruth import render_frame
-    from scene_server.control.randomize import RandomizationConfig, for_mesh, sample_frame
-    from scene_server.convert.pipeline import load_keypoint_set
-    from scene_server.mesh import load_mesh
-    from scene_server.render import Renderer
     from tests._control_common import write_keypoints
 
     torch.set_num_threads(1)
@@ -139,7 +139,7 @@ def fitted(tmp_path_factory):
 
 def _pose_confidence() -> dict:
     """Pose-confidence parameters fitted on synthetic validation statistics (a spread score: 3 wrong poses)."""
-    from scene_server.convert.confidence import fit_pose_confidence
+    from keyloc.convert.confidence import fit_pose_confidence
 
     rng = np.random.default_rng(3)
     stats = [
@@ -296,8 +296,8 @@ def test_dropout_masks_follow_the_documented_convention(fitted):
 def _torch_reference(fitted, image: np.ndarray, box) -> tuple[dict, object, np.ndarray]:
     """TwoStage.predict at t = 1 (with `box`, or its own localiser's when None) and the two-stage PnP on its
     keypoints, in this process: the service path's computation without the sockets."""
-    from scene_server.convert.pipeline import floor_covariances
-    from scene_server.convert.pnp import select_keypoints, solve_pnp
+    from clients.predictor import floor_covariances
+    from keyloc.convert.pnp import select_keypoints, solve_pnp
 
     r = fitted.model.predict(image, box=None if box is None else np.asarray(box), t=1)
     used = select_keypoints(r["uv"], r["score"], 0.0, (320, 240))
@@ -330,8 +330,8 @@ def test_predict_runtime_onnx_imports_no_torch_and_matches_the_torch_estimator(f
     - the pose is the two-stage solve_pnp of those keypoints, exactly, and equals the torch keypoints' pose;
     - the whole path (each runtime with its own box) agrees within E2E_UV_TOL_PX.
     """
-    from scene_server.convert.pipeline import floor_covariances
-    from scene_server.convert.pnp import select_keypoints, solve_pnp
+    from clients.predictor import floor_covariances
+    from keyloc.convert.pnp import select_keypoints, solve_pnp
 
     out = fitted.tmp / "pred_onnx"
     argv = ["predict", "--runtime", "onnx", "--model", str(fitted.onnx), "--image", str(fitted.tmp / "images"),
@@ -421,8 +421,8 @@ def test_mc_passes_and_not_found(fitted, tmp_path):
 
     from clients.cli import main
     from clients.onnx_predict import OnnxPredictor
-    from scene_server.camera import load_camera
-    from scene_server.convert.pipeline import PredictConfig
+    from clients.predictor import PredictConfig
+    from keyloc.camera import load_camera
 
     cam = load_camera(fitted.tmp / "cam.json")
     img = fitted.frames[3].image
@@ -567,7 +567,7 @@ def test_the_latency_benchmarks_loop_runs_on_the_exported_model(fitted, monkeypa
     imports make it slow), one pair on this file's model: finite positive latencies for both paths."""
     import importlib.util
 
-    from scene_server.camera import load_camera
+    from keyloc.camera import load_camera
 
     monkeypatch.syspath_prepend(str(REPO / "bench"))  # the bench scripts import their _common module by name
     spec = importlib.util.spec_from_file_location("bench_onnx_predict", REPO / "bench" / "onnx_predict.py")

@@ -7,7 +7,7 @@ import shapely.geometry
 import shapely.ops
 import trimesh
 
-from scene_server.convert.overlay import (
+from clients.overlay import (
     contact_sheet,
     draw_keypoints,
     draw_pose_overlay,
@@ -15,7 +15,7 @@ from scene_server.convert.overlay import (
     mesh_outline,
     silhouette_mask,
 )
-from scene_server.convert.refine import so3_exp
+from keyloc.convert.refine import so3_exp
 
 K = np.array([[300.0, 0.0, 80.0], [0.0, 300.0, 60.0], [0.0, 0.0, 1.0]])
 

@@ -6,9 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from protocol.errors import OpError
-from scene_server.convert.pnp import METHODS, min_keypoints, select_keypoints, solve_pnp
-from scene_server.convert.refine import nees, pose_covariance, pose_delta, project_with_jacobian, so3_exp
+from keyloc.convert.pnp import METHODS, PnPError, min_keypoints, select_keypoints, solve_pnp
+from keyloc.convert.refine import nees, pose_covariance, pose_delta, project_with_jacobian, so3_exp
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 610.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -111,7 +110,7 @@ BELOW = [
 @pytest.mark.parametrize("method,ransac,coplanar,n,need", BELOW)
 def test_below_the_minimum_count_is_not_enough_keypoints(method, ransac, coplanar, n, need):
     X, uv, _, _ = scene(n, 7, coplanar)
-    with pytest.raises(OpError) as e:
+    with pytest.raises(PnPError) as e:
         solve_pnp(X, uv, K, method=method, ransac=ransac)
     assert e.value.code == "not_enough_keypoints"
     assert e.value.field == "uv"
@@ -186,7 +185,7 @@ def test_wrong_method_configurations_are_bad_requests():
         ({"refine": "gn"}, "refine"),
         ({"cov": -np.tile(np.eye(2), (8, 1, 1))}, "cov"),
     ]:
-        with pytest.raises(OpError) as e:
+        with pytest.raises(PnPError) as e:
             solve_pnp(X, uv, K, **kwargs)
         assert e.value.code == "bad_request" and e.value.field == fieldname, kwargs
 

@@ -6,11 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
+from keyloc.convert.pnp import solve_pnp
+from keyloc.convert.refine import so3_exp
 from protocol.client import Client
 from protocol.errors import OpError, RemoteError
-from scene_server.convert.pnp import solve_pnp
-from scene_server.convert.pnp_ops import handle_solve_pnp
-from scene_server.convert.refine import so3_exp
+from scene_server.ops_convert import handle_solve_pnp
 
 K = [[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]]
 

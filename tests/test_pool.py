@@ -13,14 +13,14 @@ import time
 import numpy as np
 import pytest
 
-from scene_server.assets import default_object_path
+from keyloc.assets import default_object_path
 from tests.conftest import REPO
 
 
 @pytest.fixture(scope="module")
 def obj():
-    from scene_server.control.randomize import RandomizationConfig, for_mesh
-    from scene_server.mesh import load_mesh
+    from keyloc.control.randomize import RandomizationConfig, for_mesh
+    from keyloc.mesh import load_mesh
 
     lm = load_mesh(default_object_path(), "m")
     cfg = for_mesh(
@@ -44,10 +44,10 @@ def obj():
 @pytest.fixture(scope="module")
 def rendered(obj):
     """20 pool views and the full 640x480 render of the same frame (the object alone, the frame's lights)."""
-    from scene_server.control.groundtruth import frame_lights
-    from scene_server.control.pool import ViewRenderer
-    from scene_server.control.randomize import sample_frame
-    from scene_server.render import Renderer, SceneObject
+    from keyloc.control.groundtruth import frame_lights
+    from keyloc.control.pool import ViewRenderer
+    from keyloc.control.randomize import sample_frame
+    from keyloc.render.renderer import Renderer, SceneObject
 
     lm, cfg, kp = obj
     vr = ViewRenderer(lm.mesh, kp, cfg, seed=7)
@@ -108,8 +108,8 @@ def test_a_view_patch_is_premultiplied_and_cut_tight_to_its_silhouette(rendered)
 
 
 def test_view_keypoints_are_the_pinhole_projection_and_the_full_frames_visibility(rendered, obj):
-    from scene_server.control.groundtruth import keypoint_ground_truth
-    from scene_server.render import SceneObject
+    from keyloc.control.groundtruth import keypoint_ground_truth
+    from keyloc.render.renderer import SceneObject
 
     lm, _, kp = obj
     for view, full, p in rendered:
@@ -124,8 +124,8 @@ def test_view_keypoints_are_the_pinhole_projection_and_the_full_frames_visibilit
 
 
 def test_a_view_depends_on_its_seed_and_index_only(obj):
-    from scene_server.control.pool import ViewRenderer
-    from scene_server.control.pool_format import encode_rgba
+    from keyloc.control.pool import ViewRenderer
+    from keyloc.formats.pool import encode_rgba
 
     lm, cfg, kp = obj
     a, b = ViewRenderer(lm.mesh, kp, cfg, seed=3), ViewRenderer(lm.mesh, kp, cfg, seed=3)
@@ -156,7 +156,7 @@ def _pool_bytes(root):
 
 
 def test_a_pool_killed_mid_way_resumes_to_the_same_bytes(tmp_path, obj):
-    from scene_server.control.pool_format import Pool
+    from keyloc.formats.pool import Pool
 
     lm, _, kp = obj
     kp_path = _kp_file(tmp_path, lm, kp)
@@ -187,7 +187,7 @@ def test_a_pool_killed_mid_way_resumes_to_the_same_bytes(tmp_path, obj):
 
 
 def test_a_pool_refuses_another_keypoint_set_and_another_format(tmp_path, obj):
-    from scene_server.control.pool_format import Pool, PoolError
+    from keyloc.formats.pool import Pool, PoolError
 
     lm, _, kp = obj
     kp_path = _kp_file(tmp_path, lm, kp)

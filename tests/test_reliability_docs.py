@@ -55,7 +55,7 @@ def test_formats_defines_every_format_the_project_relies_on():
 
 
 def test_formats_lists_the_keypoint_sources_the_reader_accepts():
-    from scene_server.generate.keypoints_file import SOURCES
+    from keyloc.keypoints import SOURCES
 
     text = _section("Keypoint-set file")
     listed = re.search(r"`source` is one of: (.*?)\.", text).group(1)
@@ -81,7 +81,7 @@ def test_formats_lists_the_manifest_and_identity_keys_generate_writes(tmp_path):
 
     from _control_common import small_config, write_object
 
-    from scene_server.control.generate import generate
+    from keyloc.control.generate import generate
 
     mesh, kp, _ = write_object(tmp_path / "obj")
     generate(

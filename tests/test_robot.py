@@ -7,8 +7,8 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from scene_server.convert.refine import pose_delta, so3_exp
-from scene_server.convert.robot import (
+from keyloc.convert.refine import pose_delta, so3_exp
+from keyloc.convert.robot import (
     KinematicErrorModel,
     camera_to_base,
     fuse,
@@ -16,9 +16,9 @@ from scene_server.convert.robot import (
     prior_with_covariance,
     project_keypoints,
 )
-from scene_server.generate.robot_keypoints import joint_origin_keypoints
-from scene_server.geometry import look_at
-from scene_server.robot import load_robot
+from keyloc.generate.robot_keypoints import joint_origin_keypoints
+from keyloc.geometry import look_at
+from keyloc.robot import load_robot
 
 READY = np.array([0, -0.785, 0, -2.356, 0, 1.571, 0.785, 0.0])
 
@@ -107,8 +107,8 @@ def test_joint_vectors_are_checked_against_length_nan_and_limits(panda):
 
 def test_link_id_buffer_gives_self_occlusion_where_a_known_link_covers_a_joint(panda, kps):
     """From straight above the ready pose, link5 (the forearm) hides the base origin (link0's keypoint)."""
-    from scene_server.control.robot_frames import keypoint_visibility, robot_objects
-    from scene_server.render import Renderer
+    from keyloc.control.robot_frames import keypoint_visibility, robot_objects
+    from keyloc.render.renderer import Renderer
 
     K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
     eye = np.array([0.0, 0.0, 2.0])
@@ -209,7 +209,7 @@ def test_stretched_arm_gives_a_large_pose_covariance_not_false_confidence(panda,
 
 
 def test_rigid_seeders_run_per_link_and_give_link_frame_surface_points(panda):
-    from scene_server.generate.robot_keypoints import seed_link_keypoints
+    from keyloc.generate.robot_keypoints import seed_link_keypoints
 
     links = ["panda_link2", "panda_link4", "panda_hand"]
     kps = seed_link_keypoints(panda, "fps", 3, links=links, seed=1, views=12)

@@ -10,22 +10,22 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from scene_server.control.robot_generate import (
+from keyloc.control.robot_generate import (
     RobotGenerateConfig,
     generate_robot_dataset,
     read_scene_joints,
     render_robot_frame,
     sample_robot_frame,
 )
-from scene_server.convert.robot import (
+from keyloc.convert.robot import (
     KinematicErrorModel,
     prior_from_joints,
     prior_with_covariance,
     project_keypoints,
     read_T_cam_base,
 )
-from scene_server.generate.robot_keypoints import joint_origin_keypoints
-from scene_server.robot import load_robot
+from keyloc.generate.robot_keypoints import joint_origin_keypoints
+from keyloc.robot import load_robot
 
 READY = [0, -0.785, 0, -2.356, 0, 1.571, 0.785, 0.02]
 SMALL = dict(width=160, height=120, fx=150.0, fy=150.0, cx=79.5, cy=59.5)
@@ -44,7 +44,7 @@ def kps(panda):
 @pytest.fixture(scope="module")
 def frames(panda, kps):
     """Four rendered frames (160x120, collision meshes, distractors on) with their params."""
-    from scene_server.render import Renderer
+    from keyloc.render.renderer import Renderer
 
     cfg = RobotGenerateConfig(**SMALL, scene={"n_distractors_range": [1, 3], "occluder_probability": 0.7})
     meshes = panda.link_meshes("collision")
@@ -115,8 +115,8 @@ def test_frame_prior_is_fk_of_the_measured_joints_through_the_perturbed_camera(p
 
 
 def test_working_pose_mode_samples_near_the_poses_within_limits(panda, kps):
-    from scene_server.control.randomize import frame_rng
-    from scene_server.control.robot_generate import sample_joints
+    from keyloc.control.randomize import frame_rng
+    from keyloc.control.robot_generate import sample_joints
 
     cfg = RobotGenerateConfig(
         **SMALL, joint_mode="working", working_poses=(tuple(READY),), working_spread_rad=0.1
@@ -129,8 +129,8 @@ def test_working_pose_mode_samples_near_the_poses_within_limits(panda, kps):
 
 
 def test_dataset_joint_angles_read_back_equal_those_written(panda, kps, tmp_path):
-    from scene_server.control.bop_reader import Dataset
-    from scene_server.generate.robot_keypoints import load_link_keypoints
+    from keyloc.formats.bop_reader import Dataset
+    from keyloc.generate.robot_keypoints import load_link_keypoints
 
     cfg = RobotGenerateConfig(**SMALL)
     summary = generate_robot_dataset(
@@ -316,8 +316,8 @@ def test_predict_without_prior_channels_over_the_protocol_cannot_use_a_prior(fra
 def test_a_joint_prior_file_round_trip_for_predict(panda, kps, tmp_path):
     """The files that `keyloc predict --prior joints.json` reads: prior, link keypoint set and camera JSON with
     T_cam_base; a bad joint vector in the file is refused with the joint's name."""
-    from scene_server.convert.robot import joints_prior_from_files
-    from scene_server.generate.robot_keypoints import keypoint_set, urdf_sha256
+    from keyloc.convert.robot import joints_prior_from_files
+    from keyloc.generate.robot_keypoints import keypoint_set, urdf_sha256
 
     K, R, t = _camera()
     kp_path = tmp_path / "kp.json"
@@ -340,10 +340,10 @@ def test_a_joint_prior_file_round_trip_for_predict(panda, kps, tmp_path):
 def test_joints_without_T_cam_base_give_no_prior_but_fk_points_for_camera_to_base(panda, kps, tmp_path):
     """DREAM's case: joint angles but no calibration. PnP of the keypoints against robot_inputs' base-frame FK
     points (what the predict pipeline's PnP receives as its model points) recovers T_cam_base."""
-    from scene_server.convert.pnp import solve_pnp
-    from scene_server.convert.refine import pose_delta
-    from scene_server.convert.robot import fused_keypoints, robot_inputs
-    from scene_server.generate.robot_keypoints import keypoint_set, urdf_sha256
+    from keyloc.convert.pnp import solve_pnp
+    from keyloc.convert.refine import pose_delta
+    from keyloc.convert.robot import fused_keypoints, robot_inputs
+    from keyloc.generate.robot_keypoints import keypoint_set, urdf_sha256
 
     K, R, t = _camera()
     kp_path = tmp_path / "kp.json"
@@ -370,7 +370,7 @@ def test_joints_without_T_cam_base_give_no_prior_but_fk_points_for_camera_to_bas
 def test_decimated_visual_meshes_render_the_same_arm_as_the_collision_meshes(panda, kps):
     """The decimated visuals (~2k faces per mesh; loading the ~400k-vertex .dae files takes seconds) and the
     collision meshes cover nearly the same pixels at one frame."""
-    from scene_server.render import Renderer
+    from keyloc.render.renderer import Renderer
 
     cfg = RobotGenerateConfig(**SMALL, scene={"n_distractors_range": [0, 0], "occluder_probability": 0.0})
     p = sample_robot_frame(cfg, panda, kps, 2, 0)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from _strong_robot import save_prior_following_net
 
-from scene_server.geometry import look_at
+from keyloc.geometry import look_at
 from tests.conftest import REPO
 
 READY = [0, -0.785, 0, -2.356, 0, 1.571, 0.785, 0.0]
@@ -19,10 +19,10 @@ READY = [0, -0.785, 0, -2.356, 0, 1.571, 0.785, 0.0]
 
 @pytest.fixture(scope="module")
 def robot_files(shared_data, tmp_path_factory, scene_service, nn_service):
-    from scene_server.control.robot_frames import robot_objects
-    from scene_server.generate.robot_keypoints import joint_origin_keypoints, keypoint_set, urdf_sha256
-    from scene_server.render import Renderer
-    from scene_server.robot import load_robot
+    from keyloc.control.robot_frames import robot_objects
+    from keyloc.generate.robot_keypoints import joint_origin_keypoints, keypoint_set, urdf_sha256
+    from keyloc.render.renderer import Renderer
+    from keyloc.robot import load_robot
 
     tmp = tmp_path_factory.mktemp("robot")
     panda = load_robot(shared_data / "franka_panda" / "urdf" / "panda.urdf")
@@ -82,10 +82,10 @@ def test_predict_follows_the_prior_joints_and_calibration(
     # Another prior: other joint angles, and a camera file whose T_cam_base is 9 deg and 30 cm off. The keypoints
     # move to the FK projection of the new joints through the new T_cam_base (computed here), and PnP against the
     # new joints' FK points returns the new T_cam_base, not the first one.
-    from scene_server.convert.refine import so3_exp
-    from scene_server.convert.robot import project_keypoints
-    from scene_server.generate.robot_keypoints import load_link_keypoints
-    from scene_server.robot import load_robot
+    from keyloc.convert.refine import so3_exp
+    from keyloc.convert.robot import project_keypoints
+    from keyloc.generate.robot_keypoints import load_link_keypoints
+    from keyloc.robot import load_robot
 
     cam = json.loads((robot_files / "cam.json").read_text())
     R0, t0 = np.array(cam["T_cam_base"]["R"]), np.array(cam["T_cam_base"]["t"])

@@ -23,9 +23,9 @@ import pytest
 import trimesh
 
 from clients.cli import main as keyloc_main
-from scene_server.convert import bop_csv
-from scene_server.convert import pose_error as pe
-from scene_server.convert.refine import so3_exp
+from keyloc.convert.refine import so3_exp
+from keyloc.formats import bop_csv
+from keyloc.score import pose_error as pe
 
 REPO = Path(__file__).resolve().parents[1]
 MEGAPOSE = "cnos-fastsammegapose_lmo-test_16ab01bd-f020-4194-9750-d42fc7f875d2.shared-subset.csv"
@@ -387,9 +387,9 @@ def test_evaluate_estimates_csv_round_trips_through_keyloc_score(lmo, tmp_path):
     poses: bop_toolkit's rules read estimates.csv as it is, and `keyloc score` reads it unchanged and gives
     the AR, the ADD(-S) recall and the per-target ADD that evaluate reported."""
     from clients.cmd_evaluate import load_object
-    from scene_server.control.bop_reader import Dataset
-    from scene_server.convert.evaluate import Run, TargetRecord, aggregate, scenes_from_records, write_outputs
-    from scene_server.convert.recall import GtInstance
+    from keyloc.formats.bop_reader import Dataset
+    from keyloc.score.evaluate import Run, TargetRecord, aggregate, scenes_from_records, write_outputs
+    from keyloc.score.recall import GtInstance
 
     dataset = Dataset(lmo["base"], "test")
     targets = [

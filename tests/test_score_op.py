@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import trimesh
 
+from keyloc.convert.symmetry import rotation_about_axis
+from keyloc.mesh import load_mesh
+from keyloc.score import pose_error as pe
 from protocol.client import Client
 from protocol.errors import OpError, RemoteError
-from scene_server.convert import pose_error as pe
-from scene_server.convert.score_ops import handle_score
-from scene_server.convert.symmetry import rotation_about_axis
-from scene_server.mesh import load_mesh
+from scene_server.ops_score import handle_score
 from scene_server.state import SceneState
 
 K = [[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]]

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from scene_server.convert import bop_csv
-from scene_server.convert import pose_error as pe
-from scene_server.convert import recall as rc
-from scene_server.convert.symmetry import has_symmetries, load_models_info, symmetry_transformations
+from keyloc.convert.symmetry import has_symmetries, load_models_info, symmetry_transformations
+from keyloc.formats import bop_csv
+from keyloc.score import pose_error as pe
+from keyloc.score import recall as rc
 
 MEGAPOSE = "cnos-fastsammegapose_lmo-test_16ab01bd-f020-4194-9750-d42fc7f875d2.shared-subset.csv"
 GT_AS_EST = "gt-pbrreal-rgb-mmodel_lmo-test_lmo.shared-subset.csv"

@@ -9,9 +9,9 @@ import pytest
 import shapely
 import trimesh
 
-from scene_server.convert import bop_csv
-from scene_server.convert import pose_error as pe
-from scene_server.convert.symmetry import identity_only, rotation_about_axis, symmetry_transformations
+from keyloc.convert.symmetry import identity_only, rotation_about_axis, symmetry_transformations
+from keyloc.formats import bop_csv
+from keyloc.score import pose_error as pe
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 W, H = 640, 480

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from scene_server.convert import keypoint_error as ke
-from scene_server.convert.symmetry import rotation_about_axis
+from keyloc.convert.symmetry import rotation_about_axis
+from keyloc.score import keypoint_error as ke
 
 W, H = 640, 480
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from scene_server.assets import default_object_path
+from keyloc.assets import default_object_path
 
 TINY = {
     "crop_size": 64,
@@ -21,8 +21,8 @@ TINY = {
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
-    from scene_server.control.randomize import RandomizationConfig
-    from scene_server.mesh import load_mesh
+    from keyloc.control.randomize import RandomizationConfig
+    from keyloc.mesh import load_mesh
     from tests._control_common import write_keypoints
 
     tmp = tmp_path_factory.mktemp("stream_scene")

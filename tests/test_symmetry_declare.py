@@ -1,5 +1,5 @@
 """Symmetric objects (issue 23, item 3): declare, check and detect the symmetries of any mesh, BOP models_info as
-one input, and keypoint labels taken under the canonical equivalent pose (scene_server/generate/symmetry.py,
+one input, and keypoint labels taken under the canonical equivalent pose (keyloc/generate/symmetry.py,
 `keyloc symmetry`, the view pool's `symmetries`)."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from scene_server.generate import symmetry as S
+from keyloc.generate import symmetry as S
 
 # LM-O eggbox (obj 10) as models_info.json stores it: one 4x4 row-major matrix, translation in mm
 EGGBOX = [-0.999964, -0.00333777, -0.0077452, 0.232611, 0.00321462, -0.999869, 0.0158593, 0.694388,
@@ -139,7 +139,7 @@ def test_malformed_declarations_stop_with_one_line():
 
 
 def test_bop_models_info_parses_into_bop_toolkits_transforms(tmp_path):
-    from scene_server.convert.symmetry import symmetry_transformations
+    from keyloc.convert.symmetry import symmetry_transformations
 
     info = {
         "10": {"diameter": 164.628, "symmetries_discrete": [EGGBOX]},
@@ -156,7 +156,7 @@ def test_bop_models_info_parses_into_bop_toolkits_transforms(tmp_path):
     assert np.abs(R - M[:3, :3]).max() < 1e-4  # the stored 6 digits, re-orthonormalised
     assert np.abs(R.T @ R - np.eye(3)).max() < 1e-12 and np.linalg.det(R) > 0
     assert np.array_equal(t, np.array([0.232611, 0.694388, -0.0792063]) * 1e-3)  # mm -> m
-    # the scoring set equals scene_server.convert.symmetry's (bop_toolkit's get_symmetry_transformations)
+    # the scoring set equals keyloc.convert.symmetry's (bop_toolkit's get_symmetry_transformations)
     Rs, ts = sym.scoring_transformations()
     Rb, tb = symmetry_transformations(info["10"], unit_to_m=1e-3)
     assert Rs.shape == Rb.shape == (2, 3, 3)
@@ -174,8 +174,8 @@ def test_bop_models_info_parses_into_bop_toolkits_transforms(tmp_path):
 
 
 def test_lmo_eggbox_and_glue_declarations_check_and_a_turned_one_does_not(shared_data):
-    from scene_server.convert.symmetry import rotation_about_axis
-    from scene_server.mesh import load_mesh
+    from keyloc.convert.symmetry import rotation_about_axis
+    from keyloc.mesh import load_mesh
 
     root = shared_data / "lmo_bop_subset" / "models"
     for oid in (10, 11):  # eggbox, glue: one fitted half turn each (179.8 and 178.5 deg)
@@ -281,7 +281,7 @@ def test_an_asymmetric_object_keeps_its_labels():
 
 @pytest.fixture(scope="module")
 def pool_setup(box):
-    from scene_server.control.randomize import RandomizationConfig, for_mesh
+    from keyloc.control.randomize import RandomizationConfig, for_mesh
 
     cfg = for_mesh(
         RandomizationConfig(width=320, height=240, fx=300.0, fy=300.0, cx=159.5, cy=119.5,
@@ -294,7 +294,7 @@ def pool_setup(box):
 
 @pytest.fixture(scope="module")
 def renderer():
-    from scene_server.render import Renderer
+    from keyloc.render.renderer import Renderer
 
     r = Renderer(128, 128)
     yield r
@@ -302,7 +302,7 @@ def renderer():
 
 
 def test_pool_views_are_unchanged_without_a_declaration(box, pool_setup, renderer):
-    from scene_server.control.pool import PoolSpec, ViewRenderer, hull_vertices, render_view
+    from keyloc.control.pool import PoolSpec, ViewRenderer, hull_vertices, render_view
 
     cfg, kp = pool_setup
     hull = hull_vertices(box)
@@ -319,7 +319,7 @@ def test_pool_views_are_unchanged_without_a_declaration(box, pool_setup, rendere
 
 
 def test_pool_views_of_a_symmetric_object_carry_canonical_labels(box, pool_setup, renderer):
-    from scene_server.control.pool import hull_vertices, render_view
+    from keyloc.control.pool import hull_vertices, render_view
 
     cfg, kp = pool_setup
     hull = hull_vertices(box)
@@ -351,7 +351,7 @@ def test_cli_detect_accept_then_check(tmp_path, box, capsys):
     side = tmp_path / "part.symmetries.json"
     assert json.loads(out.out) == json.loads(side.read_text())  # stdout is the declaration that was written
     assert "ACCEPT" in out.err
-    from scene_server.mesh import load_mesh
+    from keyloc.mesh import load_mesh
 
     lm = load_mesh(mesh, "m")
     found = S.find_declaration(lm)
@@ -381,8 +381,8 @@ def test_cli_detect_accept_then_check(tmp_path, box, capsys):
 def test_render_pool_over_the_socket_follows_the_sidecar_and_names_a_bad_declaration(
     tmp_path, box, scene_service
 ):
+    from keyloc.control.randomize import RandomizationConfig
     from protocol.client import Client, RemoteError
-    from scene_server.control.randomize import RandomizationConfig
 
     mesh = tmp_path / "part.ply"
     box.export(mesh)

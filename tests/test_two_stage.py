@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scene_server.assets import default_object_path
+from keyloc.assets import default_object_path
 
 TINY = {
     "crop_size": 64,
@@ -22,7 +22,7 @@ def obj(tmp_path_factory):
     import json
 
     from clients.stream import object_geometry
-    from scene_server.mesh import load_mesh
+    from keyloc.mesh import load_mesh
     from tests._control_common import write_keypoints
 
     tmp = tmp_path_factory.mktemp("two_stage")
@@ -112,12 +112,12 @@ def test_an_image_without_the_object_gets_the_not_found_reply_over_the_socket(ob
 def trained(obj, tmp_path_factory):
     """A tiny model trained for a fixed number of steps (not seconds: the machine may be shared) on a 320-view
     pool at 160x120, and 20 held-out frames with occluders."""
+    from keyloc.control.groundtruth import render_frame
+    from keyloc.control.pool import ViewRenderer
+    from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame
+    from keyloc.render.renderer import Renderer
     from nn_server import composite as CP
     from nn_server.two_stage import StageLoop
-    from scene_server.control.groundtruth import render_frame
-    from scene_server.control.pool import ViewRenderer
-    from scene_server.control.randomize import RandomizationConfig, for_mesh, sample_frame
-    from scene_server.render import Renderer
 
     _, lm, _, kp_json, _ = obj
     xyz = np.array([k["xyz"] for k in kp_json["keypoints"]])
@@ -187,11 +187,11 @@ def test_keyloc_train_from_a_pool_writes_a_two_stage_checkpoint_and_resumes(obj,
     import subprocess
     import sys
 
+    from keyloc.control.pool import PoolSpec, ViewRenderer, pool_manifest
+    from keyloc.control.randomize import RandomizationConfig, for_mesh
+    from keyloc.formats.pool import write_manifest
     from nn_server.checkpoint import load_checkpoint
     from nn_server.two_stage import is_two_stage
-    from scene_server.control.pool import PoolSpec, ViewRenderer, pool_manifest
-    from scene_server.control.pool_format import write_manifest
-    from scene_server.control.randomize import RandomizationConfig, for_mesh
     from tests.conftest import REPO
 
     _, lm, _, kp_json, _ = obj

@@ -32,10 +32,10 @@ RENDER_SCRIPT = r"""
 import json, sys
 import numpy as np
 import clients, nn_server, protocol, pyrender, scene_server
-from scene_server.assets import default_camera_path, default_object_path
-from scene_server.camera import load_camera, project
-from scene_server.mesh import load_mesh
-from scene_server.render import Renderer, SceneObject
+from keyloc.assets import default_camera_path, default_object_path
+from keyloc.camera import load_camera, project
+from keyloc.mesh import load_mesh
+from keyloc.render.renderer import Renderer, SceneObject
 
 lm = load_mesh(default_object_path())
 cam = load_camera(default_camera_path())
@@ -183,7 +183,7 @@ def test_the_wheel_installs_and_renders_outside_the_checkout(tmp_path):
     assert rendered["t_z"] - rendered["radius"] <= lo < hi <= rendered["t_z"] + rendered["radius"]
     assert rendered["rgb_std"] > 5.0  # textured and lit, not one flat colour
 
-    asset = json.loads(run([str(py), "-c", "import json, scene_server.assets as a; print(json.dumps(str(a.default_object_path())))"], work, env).stdout)  # fmt: skip
+    asset = json.loads(run([str(py), "-c", "import json, keyloc.assets as a; print(json.dumps(str(a.default_object_path())))"], work, env).stdout)  # fmt: skip
     assert Path(asset).resolve().is_relative_to(venv.resolve())
     run(
         [keyloc, "seed", "--mesh", asset, "--method", "fps", "-n", "6", "--views", "4", "--out", "kp.json"],

@@ -4,7 +4,7 @@ Every method is called from the HTTP handler threads under one lock (the protoco
 one user edits one list). Methods return plain-JSON dicts for the page; problems are raised as `UserError`, whose
 message the page shows as it is (a readable sentence, never a stack trace).
 
-Scene server ops used (scene_server/generate/ops.py, PROTOCOL.md): load_mesh once at start (again if the scene
+Scene server ops used (scene_server/ops_generate.py, PROTOCOL.md): load_mesh once at start (again if the scene
 server restarted and forgot the mesh), render on each view change, raycast on click, project to re-draw placed
 keypoints with their visibility in each new view, seed for the seeders.
 """
@@ -22,9 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from protocol.client import Client
-from protocol.errors import RemoteError, ServiceTimeout
-from scene_server.generate.keypoints_file import (
+from keyloc.keypoints import (
     Keypoint,
     KeypointFileError,
     KeypointSet,
@@ -35,6 +33,8 @@ from scene_server.generate.keypoints_file import (
     save_keypoints,
     validate_against_mesh,
 )
+from protocol.client import Client
+from protocol.errors import RemoteError, ServiceTimeout
 
 from .paths import PathRefused, confine, display
 from .view import OrbitView
@@ -96,7 +96,7 @@ class Session:
     out_arg: str  # --out as typed, the page's default file name
     root: Path  # the folder the command started in; page paths stay inside it
     units: str = "auto"
-    force: bool = False  # accept a mesh of implausible size (scene_server.mesh.PLAUSIBLE_DIAMETER_M)
+    force: bool = False  # accept a mesh of implausible size (keyloc.mesh.PLAUSIBLE_DIAMETER_M)
     op_timeout_s: float = 10.0  # render/raycast/project; load_mesh and seed use longer ones
     retries: int = 2
     seed_views: int = 24
@@ -166,7 +166,7 @@ class Session:
             else:
                 self.mesh_error = f"Cannot load the mesh {self.mesh_path}: {reason}"
             raise UserError(self.mesh_error, e.status) from None
-        from scene_server.mesh import size_refusal  # (trimesh loads only once a mesh is in hand)
+        from keyloc.mesh import size_refusal  # (trimesh loads only once a mesh is in hand)
 
         refusal = size_refusal(self.mesh_path, float(self.mesh["diameter"]), str(self.mesh["units"]))
         if refusal is not None and not self.force:
@@ -507,7 +507,7 @@ class Session:
     def _local_loaded_mesh(self):
         """The mesh loaded in this process, for the loader's on-surface check (None where the file is not here)."""
         if self._local_mesh is None:
-            from scene_server.mesh import MeshLoadError, load_mesh
+            from keyloc.mesh import MeshLoadError, load_mesh
 
             try:
                 self._local_mesh = load_mesh(self.mesh_path, units=self.mesh["units"])
