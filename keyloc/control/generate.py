@@ -25,11 +25,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame
 from keyloc.formats.bop_writer import DEPTH_SCALE, FRAMES_PER_SCENE, DatasetWriter, scene_and_image
+
+if TYPE_CHECKING:
+    from keyloc.mesh import LoadedMesh
 
 KEYLOC_DATASET_FORMAT = "keyloc.dataset"
 THREAD_ENV = {
@@ -200,43 +204,32 @@ def _clear_temporaries(split_dir: Path) -> int:
     return n
 
 
-def generate(
-    mesh: str | Path,
-    keypoints: str | Path,
-    n: int,
-    out: str | Path,
-    *,
-    seed: int = 0,
-    workers: int = 1,
-    config: RandomizationConfig | None = None,
-    units: str = "auto",
-    split: str = "train",
-    obj_id: int = 1,
-    antialias: bool = False,
-    progress: bool = True,
-    rebuild_every_s: float = 10.0,
-    force_size: bool = False,
-) -> dict:
-    """Generate (or resume, or extend) a dataset of n frames in `out`. Returns a summary dict.
-
-    `force_size`: accept a mesh whose diameter is outside the plausible range (the `--force` of the command)."""
-    set_thread_env()
+def _load_inputs(
+    mesh: str | Path, keypoints: str | Path, units: str, force_size: bool
+) -> tuple[LoadedMesh, dict, np.ndarray]:
+    """The mesh (checked for a plausible size unless `force_size`) and its keypoint set (JSON, (K, 3) xyz)."""
     from keyloc.mesh import MeshLoadError, check_plausible_size, load_mesh
 
-    if n < 1:
-        raise GenerateError("n must be >= 1")
-    if workers < 1:
-        raise GenerateError("workers must be >= 1")
-    out = Path(out)
-    check_out_folder(out)
     try:
         lm = load_mesh(mesh, units)
         check_plausible_size(lm, force=force_size)
     except MeshLoadError as e:
         raise GenerateError(str(e)) from None
     kp_json, kp_xyz = load_keypoints_file(keypoints, lm)
-    cfg = for_mesh(config or RandomizationConfig(), lm.mesh)
-    identity = {
+    return lm, kp_json, kp_xyz
+
+
+def _dataset_identity(
+    seed: int,
+    cfg: RandomizationConfig,
+    lm: LoadedMesh,
+    kp_json: dict,
+    split: str,
+    obj_id: int,
+    antialias: bool,
+) -> dict:
+    """What makes two runs the same dataset: a rerun with another identity is refused."""
+    return {
         "seed": int(seed),
         "randomization": cfg.to_json(),
         "mesh_sha256": lm.sha256,
@@ -246,19 +239,28 @@ def generate(
         "obj_id": obj_id,
         "antialias": bool(antialias),
     }
+
+
+def _frame_count(out: Path, identity: dict, n: int) -> int:
+    """n, or the existing dataset's n_frames if larger; refuses an existing dataset of another identity."""
     manifest_path = out / "manifest.json"
-    writer = DatasetWriter(out, split)
-    n_total = n
-    if manifest_path.exists():
-        old = json.loads(manifest_path.read_text())
-        if old.get("format") != KEYLOC_DATASET_FORMAT or old.get("identity") != identity:
-            diff = sorted(k for k in identity if (old.get("identity") or {}).get(k) != identity[k])
-            raise GenerateError(
-                f"{out} holds a different dataset (differs in: {', '.join(diff) or 'format'}); "
-                "choose another --out or delete it"
-            )
-        n_total = max(n, int(old.get("n_frames", 0)))
-    manifest = {
+    if not manifest_path.exists():
+        return n
+    old = json.loads(manifest_path.read_text())
+    if old.get("format") != KEYLOC_DATASET_FORMAT or old.get("identity") != identity:
+        diff = sorted(k for k in identity if (old.get("identity") or {}).get(k) != identity[k])
+        raise GenerateError(
+            f"{out} holds a different dataset (differs in: {', '.join(diff) or 'format'}); "
+            "choose another --out or delete it"
+        )
+    return max(n, int(old.get("n_frames", 0)))
+
+
+def _manifest(
+    mesh: str | Path, lm: LoadedMesh, identity: dict, n_total: int, seed: int, split: str, obj_id: int
+) -> dict:
+    """manifest.json: the dataset's identity, objects, conventions and units."""
+    return {
         "format": KEYLOC_DATASET_FORMAT,
         "version": 1,
         "keyloc_version": keyloc_version(),
@@ -299,7 +301,11 @@ def generate(
         },
         "depth_scale": DEPTH_SCALE,
     }
-    camera = {
+
+
+def _camera(cfg: RandomizationConfig) -> dict:
+    """camera.json: the intrinsics and image size of every frame."""
+    return {
         "cx": cfg.cx,
         "cy": cfg.cy,
         "fx": cfg.fx,
@@ -308,11 +314,10 @@ def generate(
         "height": cfg.height,
         "depth_scale": DEPTH_SCALE,
     }
-    writer.write_static({obj_id: lm}, {obj_id: kp_json}, manifest, camera)
-    _clear_temporaries(out / split)
 
-    done = writer.finished_indices()
-    pending = [i for i in range(n_total) if i not in done]
+
+def _scene_counts(n_total: int, done: set[int]) -> tuple[list[int], dict[int, int], dict[int, int]]:
+    """The scenes of frames 0..n_total-1, the number of frames each should hold, and of those already done."""
     scenes_all = sorted({scene_and_image(i)[0] for i in range(n_total)})
     expected = {
         s: len(range(s * FRAMES_PER_SCENE, min(n_total, (s + 1) * FRAMES_PER_SCENE))) for s in scenes_all
@@ -322,40 +327,44 @@ def generate(
         s = scene_and_image(i)[0]
         if s in count:
             count[s] += 1
+    return scenes_all, expected, count
 
-    job = Job(
-        mesh_path=str(mesh),
-        units=units,
-        keypoints_xyz=kp_xyz.tolist(),
-        config=cfg.to_json(),
-        seed=int(seed),
-        out=str(out),
-        split=split,
-        obj_id=obj_id,
-        antialias=bool(antialias),
+
+def _progress_bar(progress: bool, n_total: int, n_done: int):
+    """A tqdm bar on stderr (None without `progress`)."""
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(
+        total=n_total,
+        initial=n_done,
+        unit="frame",
+        desc="generate",
+        file=sys.stderr,
+        dynamic_ncols=True,
+        smoothing=0.1,
     )
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(
-            total=n_total,
-            initial=n_total - len(pending),
-            unit="frame",
-            desc="generate",
-            file=sys.stderr,
-            dynamic_ncols=True,
-            smoothing=0.1,
-        )
+
+def _render_pending(
+    job: Job,
+    pending: list[int],
+    workers: int,
+    writer: DatasetWriter,
+    expected: dict[int, int],
+    count: dict[int, int],
+    bar,
+    rebuild_every_s: float,
+) -> list[float]:
+    """Render the pending frames (in this process for workers=1, else in a spawn pool), rebuilding a scene's
+    JSON when it is complete, every rebuild_every_s and at the end. Returns each frame's finish time."""
     dirty: set[int] = set()
     last_rebuild = time.monotonic()
-    t0 = time.monotonic()
-    rendered = 0
     times: list[float] = []
 
     def finished(i: int) -> None:
-        nonlocal last_rebuild, rendered
-        rendered += 1
+        nonlocal last_rebuild
         times.append(time.monotonic())
         s = scene_and_image(i)[0]
         count[s] += 1
@@ -386,18 +395,78 @@ def generate(
             writer.rebuild_scene(d)
         if bar is not None:
             bar.close()
+    return times
+
+
+def _steady_rate(times: list[float], workers: int) -> float:
+    """Frames/s after each worker's first frame (which pays its start-up)."""
+    k = min(workers, len(times) - 1)
+    return (
+        (len(times) - 1 - k) / (times[-1] - times[k]) if len(times) - 1 > k and times[-1] > times[k] else 0.0
+    )
+
+
+def generate(
+    mesh: str | Path,
+    keypoints: str | Path,
+    n: int,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    workers: int = 1,
+    config: RandomizationConfig | None = None,
+    units: str = "auto",
+    split: str = "train",
+    obj_id: int = 1,
+    antialias: bool = False,
+    progress: bool = True,
+    rebuild_every_s: float = 10.0,
+    force_size: bool = False,
+) -> dict:
+    """Generate (or resume, or extend) a dataset of n frames in `out`. Returns a summary dict.
+
+    `force_size`: accept a mesh whose diameter is outside the plausible range (the `--force` of the command)."""
+    set_thread_env()
+    if n < 1:
+        raise GenerateError("n must be >= 1")
+    if workers < 1:
+        raise GenerateError("workers must be >= 1")
+    out = Path(out)
+    check_out_folder(out)
+    lm, kp_json, kp_xyz = _load_inputs(mesh, keypoints, units, force_size)
+    cfg = for_mesh(config or RandomizationConfig(), lm.mesh)
+    identity = _dataset_identity(seed, cfg, lm, kp_json, split, obj_id, antialias)
+    writer = DatasetWriter(out, split)
+    n_total = _frame_count(out, identity, n)
+    manifest = _manifest(mesh, lm, identity, n_total, seed, split, obj_id)
+    writer.write_static({obj_id: lm}, {obj_id: kp_json}, manifest, _camera(cfg))
+    _clear_temporaries(out / split)
+
+    done = writer.finished_indices()
+    pending = [i for i in range(n_total) if i not in done]
+    scenes_all, expected, count = _scene_counts(n_total, done)
+    job = Job(
+        mesh_path=str(mesh),
+        units=units,
+        keypoints_xyz=kp_xyz.tolist(),
+        config=cfg.to_json(),
+        seed=int(seed),
+        out=str(out),
+        split=split,
+        obj_id=obj_id,
+        antialias=bool(antialias),
+    )
+    bar = _progress_bar(progress, n_total, n_total - len(pending))
+    t0 = time.monotonic()
+    times = _render_pending(job, pending, workers, writer, expected, count, bar, rebuild_every_s)
     # scenes finished in an earlier run keep their JSON; make sure every scene in range has it
     for s in scenes_all:
         if not (writer.scene_dir(s) / "scene_gt.json").exists():
             writer.rebuild_scene(s)
     elapsed = time.monotonic() - t0
-    # steady rate: after each worker's first frame (which pays its start-up)
-    k = min(workers, len(times) - 1)
-    steady = (
-        (len(times) - 1 - k) / (times[-1] - times[k]) if len(times) - 1 > k and times[-1] > times[k] else 0.0
-    )
+    rendered = len(times)
     return {
-        "steady_frames_per_s": steady,
+        "steady_frames_per_s": _steady_rate(times, workers),
         "out": str(out),
         "n_frames": n_total,
         "rendered": rendered,

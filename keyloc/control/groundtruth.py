@@ -219,6 +219,54 @@ def frame_lights(params) -> list:
     ]
 
 
+def _silhouette_counts(
+    renderer, target: list, K: np.ndarray, W: int, H: int, mask: np.ndarray, mask_visib: np.ndarray
+) -> dict:
+    """InstanceGT's boxes, pixel counts and visible fraction, as bop_toolkit's calc_gt_info computes them: an
+    object that touches the image border is rendered alone again on a 3x canvas for its full silhouette."""
+    px_count_visib = int(mask_visib.sum())
+    px_in_image = int(mask.sum())
+    touches_border = bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+    if touches_border:
+        # the 3x canvas of bop_toolkit's calc_gt_info: the image sits at offset (W, H)
+        Kb = K.copy()
+        Kb[0, 2] += W
+        Kb[1, 2] += H
+        renderer.resize(3 * W, 3 * H)
+        try:
+            big = renderer.render_depth(target, Kb) > 0
+        finally:
+            renderer.resize(W, H)
+        px_count_all = int(big.sum())
+        box_full = bbox_from_mask(big, offset=(W, H))
+    else:
+        px_count_all = px_in_image
+        box_full = bbox_from_mask(mask)
+    visib_fract = px_count_visib / px_count_all if px_count_all > 0 else 0.0
+    return {
+        "bbox_obj": box_full if px_count_visib > 0 else list(EMPTY_BOX),
+        "bbox_visib": bbox_from_mask(mask_visib),
+        "px_count_all": px_count_all,
+        "px_count_valid": px_in_image,
+        "px_count_visib": px_count_visib,
+        "visib_fract": float(visib_fract),
+    }
+
+
+def _prior_keypoints(
+    params: FrameParams, keypoints_xyz: np.ndarray, K: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The prior pose (Rp, tp) and the keypoints projected with it: prior_uv (0 where not finite) and
+    prior_valid (in front of the camera and on the image)."""
+    from keyloc.camera import project
+
+    Rp, tp = params.prior_pose()
+    prior_uv, prior_z = project(keypoints_xyz, K, Rp, tp)
+    prior_valid = (prior_z > 0) & inside_image(prior_uv, params.width, params.height)
+    prior_uv = np.where(np.isfinite(prior_uv), prior_uv, 0.0)
+    return Rp, tp, prior_uv, prior_valid
+
+
 def render_frame(
     renderer,
     params: FrameParams,
@@ -259,47 +307,16 @@ def render_frame(
     # alone, the object's silhouette is its visible part; with extras it needs its own depth pass
     mask = renderer.render_depth(objects[:1], K) > 0 if len(objects) > 1 else mask_visib
 
-    px_count_visib = int(mask_visib.sum())
-    px_in_image = int(mask.sum())
-    touches_border = bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
-    if touches_border:
-        # the 3x canvas of bop_toolkit's calc_gt_info: the image sits at offset (W, H)
-        Kb = K.copy()
-        Kb[0, 2] += W
-        Kb[1, 2] += H
-        renderer.resize(3 * W, 3 * H)
-        try:
-            big = renderer.render_depth(objects[:1], Kb) > 0
-        finally:
-            renderer.resize(W, H)
-        px_count_all = int(big.sum())
-        box_full = bbox_from_mask(big, offset=(W, H))
-    else:
-        px_count_all = px_in_image
-        box_full = bbox_from_mask(mask)
-    bbox_obj = box_full if px_count_visib > 0 else list(EMPTY_BOX)
-    bbox_visib = bbox_from_mask(mask_visib)
-    visib_fract = px_count_visib / px_count_all if px_count_all > 0 else 0.0
-
+    counts = _silhouette_counts(renderer, objects[:1], K, W, H, mask, mask_visib)
     uv, z, vis = keypoint_ground_truth(keypoints_xyz, R, t, K, objects, res.instance, 0)
-    Rp, tp = params.prior_pose()
-    from keyloc.camera import project
-
-    prior_uv, prior_z = project(keypoints_xyz, K, Rp, tp)
-    prior_valid = (prior_z > 0) & inside_image(prior_uv, W, H)
-    prior_uv = np.where(np.isfinite(prior_uv), prior_uv, 0.0)
+    Rp, tp, prior_uv, prior_valid = _prior_keypoints(params, keypoints_xyz, K)
     inst = InstanceGT(
         obj_id=obj_id,
         R=R,
         t=t,
         mask=mask,
         mask_visib=mask_visib,
-        bbox_obj=bbox_obj,
-        bbox_visib=bbox_visib,
-        px_count_all=px_count_all,
-        px_count_valid=px_in_image,
-        px_count_visib=px_count_visib,
-        visib_fract=float(visib_fract),
+        **counts,
         uv=uv,
         z_m=z,
         vis=vis,

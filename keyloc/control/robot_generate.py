@@ -534,53 +534,21 @@ def _rebuild_joints(writer: DatasetWriter, scene_id: int) -> None:
     atomic_write_json(d / JOINTS_FILE, out)
 
 
-def generate_robot_dataset(
-    urdf: str | Path,
+def _robot_manifest(
+    robot,
+    config: RobotGenerateConfig,
+    kps: list,
+    sha: str,
+    identity: dict,
+    ref_q: np.ndarray,
     n: int,
-    out: str | Path,
-    *,
-    seed: int = 0,
-    config: RobotGenerateConfig | None = None,
-    tip: str | None = None,
-    split: str = "train",
-    antialias: bool = False,
+    seed: int,
+    split: str,
 ) -> dict:
-    """Write n frames of a randomized robot dataset to `out` (BOP layout + keyloc extension, module doc).
+    """manifest.json of a robot dataset: identity, the robot and its error model, extensions, conventions."""
+    from keyloc.control.generate import keyloc_version
 
-    Keypoints: the distinct joint origins from the base to `tip` (default: the last link of the longest chain;
-    for the Panda pass "panda_hand" to get DREAM's set). A rerun renders only frames without a record
-    (resumable like `keyloc generate`); a rerun with another seed or config is refused.
-    """
-    from keyloc.control.generate import GenerateError, keyloc_version, set_thread_env
-    from keyloc.generate.robot_keypoints import (
-        chain_links,
-        joint_origin_keypoints,
-        keypoint_set,
-        urdf_sha256,
-    )
-    from keyloc.render.renderer import Renderer
-    from keyloc.robot import load_robot
-
-    set_thread_env()
-    config = config or RobotGenerateConfig()
-    robot = load_robot(urdf)
-    if tip is None:
-        tip = max(robot.links, key=lambda link: len(chain_links(robot, link)))
-    kps = joint_origin_keypoints(robot, tip)
-    sha = urdf_sha256(robot.urdf_path)
-    ks_json = keypoint_set(robot, kps, sha).to_json()
-    meshes = robot.link_meshes(config.mesh_kind, config.max_faces)
-    out = Path(out)
-    identity = {"seed": int(seed), "config": config.to_json(), "urdf_sha256": sha, "tip": tip, "split": split}
-    man_path = out / "manifest.json"
-    if man_path.exists():
-        old = json.loads(man_path.read_text())
-        if old.get("identity") != identity:
-            raise GenerateError(f"{out} holds a different dataset; choose another --out or delete it")
-        n = max(n, int(old.get("n_frames", 0)))
-    lo, hi = finite_limits(robot)
-    ref_q = np.clip(np.zeros(len(lo)), lo, hi)
-    manifest = {
+    return {
         "format": "keyloc.dataset",
         "version": 1,
         "keyloc_version": keyloc_version(),
@@ -624,6 +592,81 @@ def generate_robot_dataset(
                   "keypoints": "m, link frames", JOINTS_FILE: "rad, m, px"},
         "depth_scale": DEPTH_SCALE,
     }  # fmt: skip
+
+
+def _render_robot_frames(
+    renderer,
+    writer: DatasetWriter,
+    pending: list[int],
+    config: RobotGenerateConfig,
+    robot,
+    meshes: dict[str, list],
+    kps: list,
+    seed: int,
+    antialias: bool,
+) -> None:
+    """Render the pending frames with `renderer` and write them, each one's joints record before its frame
+    record."""
+    model = config.error_model()
+    bg_dir = config.scene_config().background_dir
+    for i in pending:
+        params = sample_robot_frame(config, robot, kps, seed, i)
+        gt = render_robot_frame(
+            renderer, params, robot, meshes, kps, model, background_dir=bg_dir, antialias=antialias
+        )
+        s, im = scene_and_image(i)
+        # the joints record first: a finished frame (its keyloc_frames record) always has one
+        atomic_write_json(writer.scene_dir(s) / JOINTS_RECORDS_DIR / f"{im:06d}.json", joints_record(gt))
+        writer.write_frame(i, to_frame_gt(gt), params.to_json())
+
+
+def generate_robot_dataset(
+    urdf: str | Path,
+    n: int,
+    out: str | Path,
+    *,
+    seed: int = 0,
+    config: RobotGenerateConfig | None = None,
+    tip: str | None = None,
+    split: str = "train",
+    antialias: bool = False,
+) -> dict:
+    """Write n frames of a randomized robot dataset to `out` (BOP layout + keyloc extension, module doc).
+
+    Keypoints: the distinct joint origins from the base to `tip` (default: the last link of the longest chain;
+    for the Panda pass "panda_hand" to get DREAM's set). A rerun renders only frames without a record
+    (resumable like `keyloc generate`); a rerun with another seed or config is refused.
+    """
+    from keyloc.control.generate import GenerateError, set_thread_env
+    from keyloc.generate.robot_keypoints import (
+        chain_links,
+        joint_origin_keypoints,
+        keypoint_set,
+        urdf_sha256,
+    )
+    from keyloc.render.renderer import Renderer
+    from keyloc.robot import load_robot
+
+    set_thread_env()
+    config = config or RobotGenerateConfig()
+    robot = load_robot(urdf)
+    if tip is None:
+        tip = max(robot.links, key=lambda link: len(chain_links(robot, link)))
+    kps = joint_origin_keypoints(robot, tip)
+    sha = urdf_sha256(robot.urdf_path)
+    ks_json = keypoint_set(robot, kps, sha).to_json()
+    meshes = robot.link_meshes(config.mesh_kind, config.max_faces)
+    out = Path(out)
+    identity = {"seed": int(seed), "config": config.to_json(), "urdf_sha256": sha, "tip": tip, "split": split}
+    man_path = out / "manifest.json"
+    if man_path.exists():
+        old = json.loads(man_path.read_text())
+        if old.get("identity") != identity:
+            raise GenerateError(f"{out} holds a different dataset; choose another --out or delete it")
+        n = max(n, int(old.get("n_frames", 0)))
+    lo, hi = finite_limits(robot)
+    ref_q = np.clip(np.zeros(len(lo)), lo, hi)
+    manifest = _robot_manifest(robot, config, kps, sha, identity, ref_q, n, seed, split)
     camera = {"cx": config.cx, "cy": config.cy, "fx": config.fx, "fy": config.fy}
     camera.update({"width": config.width, "height": config.height, "depth_scale": DEPTH_SCALE})
     writer = DatasetWriter(out, split)
@@ -631,19 +674,9 @@ def generate_robot_dataset(
                         camera)  # fmt: skip
     done = writer.finished_indices()
     pending = [i for i in range(n) if i not in done]
-    model = config.error_model()
-    bg_dir = config.scene_config().background_dir
     scenes = sorted({scene_and_image(i)[0] for i in range(n)})
     with Renderer(config.width, config.height) as r:
-        for i in pending:
-            params = sample_robot_frame(config, robot, kps, seed, i)
-            gt = render_robot_frame(
-                r, params, robot, meshes, kps, model, background_dir=bg_dir, antialias=antialias
-            )
-            s, im = scene_and_image(i)
-            # the joints record first: a finished frame (its keyloc_frames record) always has one
-            atomic_write_json(writer.scene_dir(s) / JOINTS_RECORDS_DIR / f"{im:06d}.json", joints_record(gt))
-            writer.write_frame(i, to_frame_gt(gt), params.to_json())
+        _render_robot_frames(r, writer, pending, config, robot, meshes, kps, seed, antialias)
     for s in scenes:
         writer.rebuild_scene(s)
         _rebuild_joints(writer, s)

@@ -300,6 +300,53 @@ def _names(n: int) -> list[str]:
     return [f"kp{i:0{width}d}" for i in range(n)]
 
 
+def _detector_keypoints(
+    loaded,
+    method: str,
+    n: int,
+    vs: list[View],
+    spacing: float,
+    renderer,
+    pts: np.ndarray,
+    pt_normals: np.ndarray,
+    views: int,
+) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
+    """Keypoints of a detector method: spread picks among its raycast detections over the views `vs` (rendered
+    with `renderer`, or a Renderer of its own), topped up by fps over the visible samples `pts` (normals
+    `pt_normals`) when too few fit. Returns xyz, normals, sources and warnings."""
+    warnings: list[str] = []
+    own_renderer = renderer is None
+    if own_renderer:
+        from keyloc.render.renderer import Renderer
+
+        renderer = Renderer(VIEW_SIZE, VIEW_SIZE)
+    try:
+        cx, cn, cr, source = detector_candidates(loaded.mesh, vs, method, loaded.diameter, renderer)
+    finally:
+        if own_renderer:
+            renderer.close()
+    idx = spread_picks(cx, cr, n, spacing, loaded.diameter)
+    xyz, normals, sources = cx[idx], cn[idx], [source] * len(idx)
+    if len(idx) >= 2:
+        got = keypoint_spread(xyz, loaded.diameter)["span_fraction"]
+        if got < MIN_SPAN_FRACTION:
+            allowed = _pairwise_max(cx)[0] / loaded.diameter
+            warnings.append(
+                f"{method}: the detections span only {100 * got:.0f} % of the diameter (all candidates: "
+                f"{100 * allowed:.0f} %); clustered keypoints condition PnP badly, consider fps or more views"
+            )
+    if len(idx) < n:
+        top = farthest_point_sampling(pts, n - len(idx), 0, chosen=xyz if len(xyz) else None)
+        warnings.append(
+            f"{method}: only {len(idx)} usable detections at {spacing:.4g} m spacing over {views} views; "
+            f"{n - len(idx)} point(s) added by fps"
+        )
+        xyz = np.vstack([xyz, pts[top]])
+        normals = np.vstack([normals, pt_normals[top]])
+        sources += ["fps"] * len(top)
+    return xyz, normals, sources, warnings
+
+
 def seed_keypoints(
     loaded,
     method: str,
@@ -337,35 +384,10 @@ def seed_keypoints(
         idx = farthest_point_sampling(pts, n, int(rng.integers(len(pts))))
         xyz, normals, sources = pts[idx], fnormals[faces[idx]], ["fps"] * len(idx)
     else:
-        own_renderer = renderer is None
-        if own_renderer:
-            from keyloc.render.renderer import Renderer
-
-            renderer = Renderer(VIEW_SIZE, VIEW_SIZE)
-        try:
-            cx, cn, cr, source = detector_candidates(mesh, vs, method, loaded.diameter, renderer)
-        finally:
-            if own_renderer:
-                renderer.close()
-        idx = spread_picks(cx, cr, n, spacing, loaded.diameter)
-        xyz, normals, sources = cx[idx], cn[idx], [source] * len(idx)
-        if len(idx) >= 2:
-            got = keypoint_spread(xyz, loaded.diameter)["span_fraction"]
-            if got < MIN_SPAN_FRACTION:
-                allowed = _pairwise_max(cx)[0] / loaded.diameter
-                warnings.append(
-                    f"{method}: the detections span only {100 * got:.0f} % of the diameter (all candidates: "
-                    f"{100 * allowed:.0f} %); clustered keypoints condition PnP badly, consider fps or more views"
-                )
-        if len(idx) < n:
-            top = farthest_point_sampling(pts, n - len(idx), 0, chosen=xyz if len(xyz) else None)
-            warnings.append(
-                f"{method}: only {len(idx)} usable detections at {spacing:.4g} m spacing over {views} views; "
-                f"{n - len(idx)} point(s) added by fps"
-            )
-            xyz = np.vstack([xyz, pts[top]])
-            normals = np.vstack([normals, fnormals[faces[top]]])
-            sources += ["fps"] * len(top)
+        xyz, normals, sources, found = _detector_keypoints(
+            loaded, method, n, vs, spacing, renderer, pts, fnormals[faces], views
+        )
+        warnings += found
 
     if len(xyz) < n:
         raise SeedError(

@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -434,28 +435,46 @@ def _thesis_metrics(pairs, estimates, targets, scenes, objects, visib_gt_min, n_
     return overall, per_obj
 
 
-def score_results(
-    results_path: str | Path,
-    dataset_root: str | Path,
-    models_dir: str | Path | None = None,
-    targets_path: str | Path | None = None,
-    split: str | None = None,
-    n_top: int = -1,
-    visib_gt_min: float = -1,
-    vsd: bool = True,
-    vsd_delta_m: float = rc.VSD_DELTA_M,
-) -> dict:
-    """Score a BOP'19 results CSV against a BOP dataset. Returns the report (see module docstring): settings,
-    "bop19" (AR and recalls), "per_object", "thesis", "dream" and "estimates" (per-estimate errors).
+@dataclass
+class _ScoringInputs:
+    """The read and checked inputs of one `score_results` run (units in metres)."""
 
-    Raises ScoreInputError (or bop_csv.BopCsvError, bop_reader.DatasetError) with a one-line message."""
+    results_path: Path
+    root: Path
+    dataset: Dataset
+    models_dir: Path
+    info_path: Path
+    estimates: list[BopEstimate]
+    avg_time: float
+    targets: list[dict]
+    targets_source: str
+    keys: set[tuple[int, int]]
+    scenes: dict[int, rc.BopScene]
+    frame_of: dict
+    objects: dict[int, ScoringObject]
+    t_ratio: float | None
+
+
+def _open_dataset(root: Path, split: str | None) -> Dataset:
+    """The dataset's split: `split`, else "test" for a BOP dataset that has one (not a keyloc dataset)."""
     from keyloc.formats.bop_reader import Dataset
 
-    results_path = Path(results_path)
-    root = Path(dataset_root)
     if split is None and (root / "test").is_dir() and not (root / "manifest.json").exists():
         split = "test"
-    dataset = Dataset(root, split)
+    return Dataset(root, split)
+
+
+def _load_inputs(
+    results_path: str | Path,
+    dataset_root: str | Path,
+    models_dir: str | Path | None,
+    targets_path: str | Path | None,
+    split: str | None,
+) -> _ScoringInputs:
+    """Read the CSV, the dataset's targets, scenes and models, and run every input check (module docstring)."""
+    results_path = Path(results_path)
+    root = Path(dataset_root)
+    dataset = _open_dataset(root, split)
     models_dir = Path(models_dir) if models_dir is not None else default_models_dir(root)
     if not models_dir.is_dir():
         raise ScoreInputError(f"{models_dir}: no such models folder (pass --models DIR)")
@@ -483,41 +502,81 @@ def score_results(
     )
     check_object_scale(objects, scenes, info_path, dataset)
     t_ratio = check_translation_units(estimates, scenes, results_path)
+    return _ScoringInputs(
+        results_path=results_path,
+        root=root,
+        dataset=dataset,
+        models_dir=models_dir,
+        info_path=info_path,
+        estimates=estimates,
+        avg_time=avg_time,
+        targets=targets,
+        targets_source=targets_source,
+        keys=keys,
+        scenes=scenes,
+        frame_of=frame_of,
+        objects=objects,
+        t_ratio=t_ratio,
+    )
 
-    with_depth = vsd and all(frame_of[k].depth_path is not None for k in keys)
+
+def _depth_loader(inp: _ScoringInputs) -> Callable[[int, int], np.ndarray]:
+    """depth_of(scene_id, im_id) in metres, keeping the last image (estimates and targets come image by image)."""
     depth_cache: dict[tuple[int, int], np.ndarray] = {}
 
     def depth_of(scene_id: int, im_id: int) -> np.ndarray:
         k = (scene_id, im_id)
         if k not in depth_cache:
             depth_cache.clear()  # estimates and targets come image by image: keep one depth image
-            depth_cache[k] = dataset.load_depth(frame_of[k]).astype(np.float64)
+            depth_cache[k] = inp.dataset.load_depth(inp.frame_of[k]).astype(np.float64)
         return depth_cache[k]
 
-    models = {o: obj.model for o, obj in objects.items()}
+    return depth_of
+
+
+def _bop_errors(
+    inp: _ScoringInputs,
+    n_top: int,
+    depth_of: Callable[[int, int], np.ndarray] | None,
+    vsd_delta_m: float,
+) -> dict[str, list[dict]]:
+    """BOP'19's per-target errors (recall.calc_errors): MSSD, MSPD, and VSD when `depth_of` is given."""
+    models = {o: obj.model for o, obj in inp.objects.items()}
     errs = {
-        kind: rc.calc_errors(kind, estimates, targets, scenes, models, n_top) for kind in ("mssd", "mspd")
+        kind: rc.calc_errors(kind, inp.estimates, inp.targets, inp.scenes, models, n_top)
+        for kind in ("mssd", "mspd")
     }
-    if with_depth:
+    if depth_of is not None:
         errs["vsd"] = rc.calc_errors(
-            "vsd", estimates, targets, scenes, models, n_top, depth_of, vsd_delta_m, rc.VSD_TAUS
+            "vsd", inp.estimates, inp.targets, inp.scenes, models, n_top, depth_of, vsd_delta_m, rc.VSD_TAUS
         )
-    # which estimates BOP kept (the top inst_count of their target): calc_errors' est_id indexes the estimates
-    # of one (scene, image, object) in file order
+    return errs
+
+
+def _kept_estimates(estimates: list[BopEstimate], mssd_errs: list[dict]) -> set[int]:
+    """Indices of the estimates BOP kept (the top inst_count of their target): calc_errors' est_id indexes
+    the estimates of one (scene, image, object) in file order."""
     per_key: dict[tuple[int, int, int], list[int]] = {}
     for idx, e in enumerate(estimates):
         per_key.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(idx)
-    kept = {per_key[(x["scene_id"], x["im_id"], x["obj_id"])][x["est_id"]] for x in errs["mssd"]}
+    return {per_key[(x["scene_id"], x["im_id"], x["obj_id"])][x["est_id"]] for x in mssd_errs}
 
-    # per-estimate errors against every GT instance of the object in the image (no shortcuts: the values
-    # bop_toolkit's pose_error functions give)
+
+def _estimate_rows(
+    inp: _ScoringInputs,
+    kept: set[int],
+    depth_of: Callable[[int, int], np.ndarray] | None,
+    vsd_delta_m: float,
+) -> tuple[dict[tuple[int, int], dict], list[dict]]:
+    """Per-estimate errors against every GT instance of the object in the image (no shortcuts: the values
+    bop_toolkit's pose_error functions give): {(estimate index, gt_id): errors} and the report's rows."""
     pairs: dict[tuple[int, int], dict] = {}
     rows = []
-    for idx, e in enumerate(estimates):
-        scene = scenes[e.scene_id]
-        obj = objects[e.obj_id]
-        gts = _matching_gt(e, scenes)
-        depth = depth_of(e.scene_id, e.im_id) if with_depth and gts else None
+    for idx, e in enumerate(inp.estimates):
+        scene = inp.scenes[e.scene_id]
+        obj = inp.objects[e.obj_id]
+        gts = _matching_gt(e, inp.scenes)
+        depth = depth_of(e.scene_id, e.im_id) if depth_of is not None and gts else None
         base = {
             "line": e.line,
             "scene_id": e.scene_id,
@@ -534,50 +593,91 @@ def score_results(
         for gt_id, g in gts:
             pairs[(idx, gt_id)] = estimate_errors(e, g, scene.K[e.im_id], obj, depth, vsd_delta_m)
             rows.append(dict(base, gt_id=gt_id, gt_visib_fract=g.visib_fract, **pairs[(idx, gt_id)]))
+    return pairs, rows
 
-    bop = _recalls(errs, targets, scenes, visib_gt_min, n_top, objects)
+
+def _per_object(
+    inp: _ScoringInputs, errs: dict, thesis_per_obj: dict, visib_gt_min: float, n_top: int
+) -> dict[int, dict]:
+    """The report's per_object: BOP'19 AR over each object's targets and its thesis recalls."""
     per_object = {}
-    thesis, thesis_per_obj = _thesis_metrics(pairs, estimates, targets, scenes, objects, visib_gt_min, n_top)
-    for o in sorted({int(t["obj_id"]) for t in targets}):
-        sub = [t for t in targets if int(t["obj_id"]) == o]
-        r = _recalls(errs, sub, scenes, visib_gt_min, n_top, objects)
+    for o in sorted({int(t["obj_id"]) for t in inp.targets}):
+        sub = [t for t in inp.targets if int(t["obj_id"]) == o]
+        r = _recalls(errs, sub, inp.scenes, visib_gt_min, n_top, inp.objects)
         th = thesis_per_obj.get(o, {})
         per_object[o] = {
             "n_targets": r["n_targets"],
-            "n_estimates": sum(1 for e in estimates if e.obj_id == o),
+            "n_estimates": sum(1 for e in inp.estimates if e.obj_id == o),
             "ar_mssd": r["ar_mssd"],
             "ar_mspd": r["ar_mspd"],
             **({"ar_vsd": r["ar_vsd"], "ar": r["ar"]} if "ar_vsd" in r else {}),
             "recall": th.get("recall"),
             "dream_add_auc_model_points": th.get("dream_add_auc_model_points"),
         }
+    return per_object
+
+
+def _settings(
+    n_top: int, visib_gt_min: float, scenes: dict[int, rc.BopScene], with_depth: bool, vsd_delta_m: float
+) -> dict:
+    """The report's settings: what was scored how (thresholds, widths, VSD)."""
+    return {
+        "n_top": n_top,
+        "visib_gt_min": visib_gt_min,
+        "mssd_thresholds_diameter": rc.MSSD_THRESHOLDS.tolist(),
+        "mspd_thresholds_px_at_640": rc.MSPD_THRESHOLDS.tolist(),
+        "reference_width_px": rc.REFERENCE_WIDTH_PX,
+        "image_width_px": {s: sc.width for s, sc in scenes.items()},
+        "max_sym_disc_step": MAX_SYM_DISC_STEP,
+        "vsd": with_depth,
+        "vsd_delta_mm": vsd_delta_m * MM_PER_M if with_depth else None,
+        "vsd_taus_diameter": rc.VSD_TAUS.tolist() if with_depth else None,
+        "vsd_thresholds": rc.VSD_THRESHOLDS.tolist() if with_depth else None,
+    }
+
+
+def score_results(
+    results_path: str | Path,
+    dataset_root: str | Path,
+    models_dir: str | Path | None = None,
+    targets_path: str | Path | None = None,
+    split: str | None = None,
+    n_top: int = -1,
+    visib_gt_min: float = -1,
+    vsd: bool = True,
+    vsd_delta_m: float = rc.VSD_DELTA_M,
+) -> dict:
+    """Score a BOP'19 results CSV against a BOP dataset. Returns the report (see module docstring): settings,
+    "bop19" (AR and recalls), "per_object", "thesis", "dream" and "estimates" (per-estimate errors).
+
+    Raises ScoreInputError (or bop_csv.BopCsvError, bop_reader.DatasetError) with a one-line message."""
+    inp = _load_inputs(results_path, dataset_root, models_dir, targets_path, split)
+    with_depth = vsd and all(inp.frame_of[k].depth_path is not None for k in inp.keys)
+    depth_of = _depth_loader(inp) if with_depth else None
+    errs = _bop_errors(inp, n_top, depth_of, vsd_delta_m)
+    kept = _kept_estimates(inp.estimates, errs["mssd"])
+    pairs, rows = _estimate_rows(inp, kept, depth_of, vsd_delta_m)
+
+    bop = _recalls(errs, inp.targets, inp.scenes, visib_gt_min, n_top, inp.objects)
+    thesis, thesis_per_obj = _thesis_metrics(
+        pairs, inp.estimates, inp.targets, inp.scenes, inp.objects, visib_gt_min, n_top
+    )
+    per_object = _per_object(inp, errs, thesis_per_obj, visib_gt_min, n_top)
     return {
         "format": "keyloc.score",
         "version": 1,
-        "results": str(results_path),
-        "dataset": str(root),
-        "split": dataset.split,
-        "models": str(models_dir),
-        "models_info": str(info_path),
-        "targets": targets_source,
+        "results": str(inp.results_path),
+        "dataset": str(inp.root),
+        "split": inp.dataset.split,
+        "models": str(inp.models_dir),
+        "models_info": str(inp.info_path),
+        "targets": inp.targets_source,
         "units": {"length": "mm", "angle": "deg", "pixel": "px"},
-        "settings": {
-            "n_top": n_top,
-            "visib_gt_min": visib_gt_min,
-            "mssd_thresholds_diameter": rc.MSSD_THRESHOLDS.tolist(),
-            "mspd_thresholds_px_at_640": rc.MSPD_THRESHOLDS.tolist(),
-            "reference_width_px": rc.REFERENCE_WIDTH_PX,
-            "image_width_px": {s: sc.width for s, sc in scenes.items()},
-            "max_sym_disc_step": MAX_SYM_DISC_STEP,
-            "vsd": with_depth,
-            "vsd_delta_mm": vsd_delta_m * MM_PER_M if with_depth else None,
-            "vsd_taus_diameter": rc.VSD_TAUS.tolist() if with_depth else None,
-            "vsd_thresholds": rc.VSD_THRESHOLDS.tolist() if with_depth else None,
-        },
-        "checks": {"median_t_over_gt_t": t_ratio},
-        "n_estimates": len(estimates),
+        "settings": _settings(n_top, visib_gt_min, inp.scenes, with_depth, vsd_delta_m),
+        "checks": {"median_t_over_gt_t": inp.t_ratio},
+        "n_estimates": len(inp.estimates),
         "n_estimates_kept": len(kept),
-        "average_time_per_image_s": avg_time,
+        "average_time_per_image_s": inp.avg_time,
         "bop19": bop,
         "per_object": per_object,
         "thesis": {k: thesis[k] for k in ("n_targets", "n_matched", "recall", "errors")},
