@@ -71,18 +71,22 @@ def untrained_two_stage(overrides: dict | None = None):
 
 
 def two_stage_pose_in_process(model, keypoints, image, camera, t: int) -> tuple[float, float]:
-    """(nn s, pnp s) of image -> pose in this process: TwoStage.predict, then the two-stage solve_pnp (RANSAC
-    over epnp_iterative at 5 px, then LM) on the floored covariances, as the predictors run it."""
+    """(nn s, pnp s) of image -> pose in this process: TwoStage.predict, then keyloc.convert.estimate's flow
+    with the two-stage PnP (RANSAC over epnp_iterative at 5 px, then LM) and confidence, as the predictors run it."""
     import time
 
-    from clients.predictor import floor_covariances
-    from keyloc.convert.pnp import select_keypoints, solve_pnp
+    from keyloc.convert import estimate as E
+
+    nn_s = [0.0]
+
+    def keypoints_of(box):
+        t0 = time.perf_counter()
+        r = model.predict(image, box, t=t, seed=0)
+        nn_s[0] += time.perf_counter() - t0
+        return r
 
     t0 = time.perf_counter()
-    r = model.predict(image, t=t, seed=0)
-    t1 = time.perf_counter()
-    used = select_keypoints(r["uv"], r["score"], 0.0, (camera.width, camera.height))
-    cov, _ = floor_covariances(r["cov"][used])
-    solve_pnp(keypoints.xyz[used], r["uv"][used], camera.K, method="epnp_iterative", ransac=True,
-              ransac_px=5.0, refine="lm", cov=cov)  # fmt: skip
-    return t1 - t0, time.perf_counter() - t1
+    config = E.EstimateConfig(E.two_stage_spec(), E.TWO_STAGE_MIN_SCORE)
+    E.estimate(keypoints_of, E.solve_in_process(keypoints.xyz, camera.K), keypoints.xyz, camera.K,
+               (camera.width, camera.height), config)  # fmt: skip
+    return nn_s[0], time.perf_counter() - t0 - nn_s[0]

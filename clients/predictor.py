@@ -1,4 +1,5 @@
-"""The Convert flow, client side: image -> NN `predict` -> drop unusable keypoints -> scene `solve_pnp` -> pose.
+"""The Convert flow, client side: image -> NN `predict` -> keyloc/convert/estimate.py (selection, scene `solve_pnp`,
+refine pass, confidence) -> pose.
 
 `Predictor` holds one client per service, the 3D keypoint set and the PnP settings. `predict(image, camera)`
 returns the predict result of docs/formats.md:
@@ -33,50 +34,22 @@ from pathlib import Path
 import numpy as np
 
 from keyloc.camera import Camera, project, undistort_image
-from keyloc.convert import confidence as conf
-from keyloc.convert.pnp import DEFAULT_METHOD, DEFAULT_RANSAC_PX, METHODS, select_keypoints
+from keyloc.convert import estimate as E
+from keyloc.convert.estimate import (  # noqa: F401 (re-exported: the names callers of the Predictor use)
+    COV_FLOOR_PX2,
+    TWO_STAGE_MIN_SCORE,
+    TWO_STAGE_PNP,
+    TWO_STAGE_RANSAC_PX,
+    PnPSpec,
+    confidence_params,
+    floor_covariances,
+    pose_statistics,
+)
+from keyloc.convert.estimate import failed_pose as _failed_pose
 from protocol.client import Client, RemoteError
 from protocol.service import Image
 
 DEFAULT_MIN_SCORE = 0.1
-
-
-# ---------------------------------------------------------------------------------------------- PnP spec
-
-
-@dataclass(frozen=True)
-class PnPSpec:
-    """A PnP configuration written like the result's `method`: "[ransac+]METHOD[+lm|+weighted]", e.g.
-    "epnp_iterative", "ransac+sqpnp", "iterative+weighted"."""
-
-    method: str = DEFAULT_METHOD
-    ransac: bool = False
-    refine: str | None = None
-    ransac_px: float = DEFAULT_RANSAC_PX
-
-    @classmethod
-    def parse(cls, text: str, ransac_px: float = DEFAULT_RANSAC_PX) -> PnPSpec:
-        parts = [p for p in text.strip().lower().split("+") if p]
-        ransac = bool(parts) and parts[0] == "ransac"
-        if ransac:
-            parts = parts[1:]
-        refine = None
-        if parts and parts[-1] in ("lm", "weighted"):
-            refine = parts.pop()
-        if len(parts) != 1 or parts[0] not in METHODS:
-            raise ValueError(
-                f"PnP spec {text!r}: expected [ransac+]METHOD[+lm|+weighted] with METHOD one of {list(METHODS)}"
-            )
-        return cls(parts[0], ransac, refine, ransac_px)
-
-    def __str__(self) -> str:
-        return ("ransac+" if self.ransac else "") + self.method + (f"+{self.refine}" if self.refine else "")
-
-    def args(self) -> dict:
-        a: dict = {"method": self.method, "ransac": self.ransac, "ransac_px": self.ransac_px}
-        if self.refine:
-            a["refine"] = self.refine
-        return a
 
 
 # ---------------------------------------------------------------------------------------------- keypoint set
@@ -142,13 +115,6 @@ def load_prior(path: str | Path, keypoints: KeypointSet, K: np.ndarray) -> tuple
 
 
 # ---------------------------------------------------------------------------------------------- predictor
-
-
-# The two-stage estimator's pose (docs/guide/convert.md): RANSAC over EPnP at 5 px (occluded keypoints are the
-# outliers), EPnP + ITERATIVE on the inliers, then Levenberg-Marquardt on them.
-TWO_STAGE_PNP = "ransac+epnp_iterative+lm"
-TWO_STAGE_RANSAC_PX = 5.0
-TWO_STAGE_MIN_SCORE = 0.0
 
 
 @dataclass
@@ -280,12 +246,54 @@ class Predictor:
         pose["inliers"] = [int(used[i]) for i in pose["inliers"]]
         pose.pop("residuals_px", None)
         if floored:
-            pose.setdefault("notes", []).append(
-                f"{floored} keypoint covariance(s) were not positive definite; eigenvalues floored at {COV_FLOOR_PX2:.4g} px²"
-            )
+            pose.setdefault("notes", []).append(E.floored_note(floored))
         return pose
 
-    # -- the whole flow
+    # -- the whole flow (keyloc/convert/estimate.py)
+
+    def keypoint_prediction(
+        self, image: np.ndarray, prior_uv: np.ndarray | None = None, prior_valid: np.ndarray | None = None
+    ):
+        """The `keypoints(box)` callable of estimate.estimate: the NN service's reply with uv, cov and score as
+        arrays (a not-found reply as it is)."""
+
+        def keypoints(box: np.ndarray | None) -> dict:
+            nn = self.nn_predict(image, prior_uv, prior_valid, box=box)
+            if nn.get("found") is False:
+                return nn
+            kps = nn["keypoints"]
+            return {
+                **nn,
+                "uv": np.array([k["uv"] for k in kps], np.float64).reshape(-1, 2),
+                "cov": np.array([k["cov"] for k in kps], np.float64).reshape(-1, 2, 2),
+                "score": np.array([k["score"] for k in kps], np.float64),
+            }
+
+        return keypoints
+
+    def estimate_config(self, spec: PnPSpec | None = None) -> E.EstimateConfig:
+        return E.EstimateConfig(
+            spec or self.config.pnp,
+            self.config.min_score,
+            bool(self.config.refine and self.two_stage),
+            self.hull,
+            self.confidence_params,
+        )
+
+    def estimate(
+        self, image: np.ndarray, K: np.ndarray, image_size: tuple[int, int], spec: PnPSpec | None = None,
+        prior_uv: np.ndarray | None = None, prior_valid: np.ndarray | None = None,
+    ) -> dict:  # fmt: skip
+        """Keypoints and pose of one (undistorted) image as arrays (estimate.estimate's dict), for evaluation."""
+        spec = spec or self.config.pnp
+        return E.estimate(
+            self.keypoint_prediction(image, prior_uv, prior_valid),
+            lambda uv, cov, used, s: self.solve(uv, cov, K, used, s),
+            self.keypoints.xyz,
+            np.asarray(K, np.float64),
+            image_size,
+            self.estimate_config(spec),
+        )
 
     def predict(
         self,
@@ -295,6 +303,7 @@ class Predictor:
         prior_valid: np.ndarray | None = None,
         decode_ms: float = 0.0,
     ) -> dict:
+        """The predict result of docs/formats.md (module doc) of one image from this camera."""
         t0 = time.perf_counter()
         if image.shape[:2] != (camera.height, camera.width):
             raise ValueError(
@@ -304,47 +313,35 @@ class Predictor:
         if undistorted:
             image = undistort_image(image, camera)
         t1 = time.perf_counter()
-        nn = self.nn_predict(image, prior_uv, prior_valid)
-        t2 = time.perf_counter()
-        if nn.get("found") is False:
-            return self._not_found(nn, camera, undistorted, decode_ms, t0, t1, t2)
-        # the refine pass crops at the caller's box and has no localiser score: the first pass's is the one
-        localizer_score = nn.get("localizer_score")
-        size = (camera.width, camera.height)
-        uv, cov, score, used, pose = self._keypoints_and_pose(nn, camera.K, size)
-        refined = False
-        if self.config.refine and self.two_stage and pose.get("success"):
-            from keyloc.convert.crop import box_from_hull
+        nn_s = [0.0]  # time spent in the NN service's predict calls (both passes with refine)
+        keypoints = self.keypoint_prediction(image, prior_uv, prior_valid)
 
-            box = box_from_hull(self.hull, camera.K, np.asarray(pose["R"]), np.asarray(pose["t"]))
-            if box is not None:
-                nn2 = self.nn_predict(image, prior_uv, prior_valid, box=box)
-                if nn2.get("found") is not False:
-                    nn = nn2
-                    uv, cov, score, used, pose = self._keypoints_and_pose(nn, camera.K, size)
-                    refined = True
-        confidence = self.confidence(uv, cov, used, pose, camera.K, localizer_score)
+        def timed(box: np.ndarray | None) -> dict:
+            t = time.perf_counter()
+            try:
+                return keypoints(box)
+            finally:
+                nn_s[0] += time.perf_counter() - t
+
+        est = E.estimate(
+            timed,
+            lambda uv, cov, used, s: self.solve(uv, cov, camera.K, used, s),
+            self.keypoints.xyz,
+            camera.K,
+            (camera.width, camera.height),
+            self.estimate_config(),
+        )
         t3 = time.perf_counter()
-        out_kps = []
-        for j, k in enumerate(nn["keypoints"]):
-            out_kps.append(
-                {
-                    "name": self.keypoints.names[j],
-                    "uv": k["uv"],
-                    "cov": k["cov"],
-                    "score": k["score"],
-                    "visible_pred": k.get("visible_pred", bool(score[j] >= self.config.min_score)),
-                    "used": bool(j in set(used.tolist())),
-                }
-            )
-        return {
-            "keypoints": out_kps,
-            "pose": pose,
-            "found": True,
+        t2 = t1 + nn_s[0]
+        nn = est["nn"]
+        out = {
+            "keypoints": [],
+            "pose": est["pose"],
+            "found": est["found"],
             "box": nn.get("box"),
-            "box_source": "pose" if refined else nn.get("box_source"),
+            "box_source": "pose" if est["refined"] else nn.get("box_source"),
             "localizer_score": nn.get("localizer_score"),
-            "confidence": confidence,
+            "confidence": est["confidence"],
             "timing_ms": {
                 "decode": decode_ms,
                 "undistort": 1e3 * (t1 - t0),
@@ -363,189 +360,23 @@ class Predictor:
             "mc": self.config.mc,
             "min_score": self.config.min_score,
         }
-
-    def estimate(
-        self, image: np.ndarray, K: np.ndarray, image_size: tuple[int, int], spec: PnPSpec | None = None
-    ) -> dict:
-        """Keypoints and pose of one (undistorted) image as arrays, for evaluation: {"uv" [K, 2] (NaN when the
-        localiser found nothing), "cov", "score", "used" (bool mask), "pose", "found", "box", "localizer_score",
-        "confidence", "keypoints_xyz", "nn"}; with config.refine, the second pass's (the confidence takes the
-        first pass's localiser score)."""
-        spec = spec or self.config.pnp
-        n = len(self.keypoints.names)
-        nn = self.nn_predict(image)
-        if nn.get("found") is False:
-            return {
-                "uv": np.full((n, 2), np.nan),
-                # finite and huge: no keypoint, so it lies outside every Mahalanobis radius (precision@s)
-                "cov": np.broadcast_to(np.eye(2) * 1e12, (n, 2, 2)).copy(),
-                "score": np.zeros(n),
-                "used": np.zeros(n, bool),
-                "pose": _failed_pose(str(spec), [nn.get("reason") or "not found"]),
-                "found": False,
-                "box": None,
-                "localizer_score": nn.get("localizer_score"),
-                "confidence": self.confidence_not_found(nn),
-                "keypoints_xyz": self.keypoints.xyz,
-                "nn": nn,
-            }
-        localizer_score = nn.get("localizer_score")
-        uv, cov, score, used, pose = self._keypoints_and_pose(nn, K, image_size, spec)
-        if self.config.refine and self.two_stage and pose.get("success"):
-            from keyloc.convert.crop import box_from_hull
-
-            box = box_from_hull(self.hull, K, np.asarray(pose["R"]), np.asarray(pose["t"]))
-            if box is not None:
-                nn2 = self.nn_predict(image, box=box)
-                if nn2.get("found") is not False:
-                    nn = nn2
-                    uv, cov, score, used, pose = self._keypoints_and_pose(nn, K, image_size, spec)
-        mask = np.zeros(n, bool)
-        mask[used] = True
-        return {
-            "uv": uv,
-            "cov": cov,
-            "score": score,
-            "used": mask,
-            "pose": pose,
-            "found": True,
-            "box": None if nn.get("box") is None else np.asarray(nn["box"], np.float64),
-            "localizer_score": nn.get("localizer_score"),
-            "confidence": self.confidence(uv, cov, used, pose, K, localizer_score),
-            "keypoints_xyz": self.keypoints.xyz,
-            "nn": nn,
-        }
-
-    def confidence(
-        self,
-        uv: np.ndarray,
-        cov: np.ndarray,
-        used: np.ndarray,
-        pose: dict,
-        K: np.ndarray,
-        localizer_score: float | None,
-    ) -> dict:
-        """The result's `confidence` (confidence.py) of a pose from these keypoints; `used` indexes them (or is
-        a bool mask)."""
-        stats = pose_statistics(self.keypoints.xyz, uv, cov, used, pose, K, localizer_score)
-        return conf.decide(stats, self.confidence_params)
-
-    def confidence_not_found(self, nn: dict) -> dict:
-        """The `confidence` when the localiser found no object: valid false, "object not found"."""
-        out = conf.decide(None, self.confidence_params, found=False)
-        out["localizer_score"] = nn.get("localizer_score")
+        if not est["found"]:
+            out["reason"] = nn.get("reason") or "the localiser found no object"
+            out["pose"]["notes"] = [out["reason"]]
+            out["covariance"], out["prior_used"] = None, False
+            return out
+        for j, k in enumerate(nn["keypoints"]):
+            out["keypoints"].append(
+                {
+                    "name": self.keypoints.names[j],
+                    "uv": k["uv"],
+                    "cov": k["cov"],
+                    "score": k["score"],
+                    "visible_pred": k.get("visible_pred", bool(est["score"][j] >= self.config.min_score)),
+                    "used": bool(est["used"][j]),
+                }
+            )
         return out
-
-    def _keypoints_and_pose(self, nn: dict, K: np.ndarray, image_size: tuple[int, int], spec=None):
-        kps = nn["keypoints"]
-        uv = np.array([k["uv"] for k in kps], np.float64).reshape(-1, 2)
-        cov = np.array([k["cov"] for k in kps], np.float64).reshape(-1, 2, 2)
-        score = np.array([k["score"] for k in kps], np.float64)
-        used = select_keypoints(uv, score, self.config.min_score, image_size)
-        return uv, cov, score, used, self.solve(uv, cov, K, used, spec)
-
-    def _not_found(self, nn: dict, camera: Camera, undistorted: bool, decode_ms: float, t0, t1, t2) -> dict:
-        """The result when the localiser finds no object: no keypoints, no pose, the reason."""
-        reason = nn.get("reason") or "the localiser found no object"
-        return {
-            "keypoints": [],
-            "pose": _failed_pose(str(self.config.pnp), [reason]),
-            "found": False,
-            "reason": reason,
-            "box": None,
-            "box_source": nn.get("box_source"),
-            "localizer_score": nn.get("localizer_score"),
-            "confidence": self.confidence_not_found(nn),
-            "timing_ms": {
-                "decode": decode_ms,
-                "undistort": 1e3 * (t1 - t0),
-                "nn": 1e3 * (t2 - t1),
-                "pnp": 0.0,
-                "total": decode_ms + 1e3 * (t2 - t0),
-            },
-            "covariance": None,
-            "prior_used": False,
-            "nn_timing_ms": nn.get("timing_ms"),
-            "image_frame": "undistorted" if undistorted else "original",
-            "K": camera.K.tolist(),
-            "image_size": [camera.width, camera.height],
-            "keypoints_sha256": self.keypoints.sha256,
-            "model": self.model_path,
-            "mc": self.config.mc,
-            "min_score": self.config.min_score,
-        }
-
-
-def confidence_params(given: dict | bool | None, stored: dict | None) -> dict | None:
-    """The pose-confidence parameters a predictor decides with: the caller's (PredictConfig.confidence; False:
-    none, so the unfitted χ² test), else the model's stored ones, else None; checked by confidence.check_params
-    (a ValueError names the field)."""
-    params = given if given is not None else stored
-    return None if params is None or params is False else conf.check_params(params)
-
-
-def pose_statistics(
-    xyz: np.ndarray,
-    uv: np.ndarray,
-    cov: np.ndarray,
-    used: np.ndarray,
-    pose: dict,
-    K: np.ndarray,
-    localizer_score: float | None,
-) -> dict | None:
-    """confidence.pose_statistics of a result's pose (None when PnP found none), its covariances floored as for
-    PnP (floor_covariances); `used` indexes the keypoints given to PnP (or is a bool mask), pose["inliers"]
-    indexes the full list."""
-    if not pose.get("success"):
-        return None
-    used = np.flatnonzero(used) if np.asarray(used).dtype == bool else np.asarray(used, np.int64)
-    c = np.asarray(cov, np.float64)
-    if len(used) and np.all(np.isfinite(c[used])):
-        c = c.copy()
-        c[used] = floor_covariances(c[used])[0]
-    return conf.pose_statistics(
-        xyz,
-        uv,
-        c,
-        K,
-        np.asarray(pose["R"], np.float64),
-        np.asarray(pose["t"], np.float64),
-        np.asarray(pose.get("inliers") or [], np.int64),
-        len(used),
-        localizer_score,
-    )
-
-
-COV_FLOOR_PX2 = 1.0 / 12.0  # the variance of a uniform one-pixel quantisation error
-
-
-def floor_covariances(cov: np.ndarray, floor: float = COV_FLOOR_PX2) -> tuple[np.ndarray, int]:
-    """Symmetrised 2x2 covariances with eigenvalues of at least `floor` (px²) where they were below it (a
-    degenerate covariance would make the weighted refinement and cov6 meaningless). Returns (cov, how many
-    were changed); positive definite ones above the floor are returned unchanged."""
-    cov = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
-    w, V = np.linalg.eigh(cov)
-    low = np.any(w < floor, axis=1)
-    if low.any():
-        w = np.maximum(w, floor)
-        cov = cov.copy()
-        cov[low] = (V[low] * w[low, None, :]) @ np.transpose(V[low], (0, 2, 1))
-    return np.ascontiguousarray(cov), int(low.sum())
-
-
-def _failed_pose(method: str, notes: list[str]) -> dict:
-    return {
-        "R": None,
-        "t": None,
-        "frame": "T_cam_model",
-        "method": method,
-        "inliers": [],
-        "reproj_err_px": None,
-        "cov6": None,
-        "success": False,
-        "requested": method,
-        "notes": notes,
-    }
 
 
 def pose_arrays(pose: dict) -> tuple[np.ndarray, np.ndarray] | None:

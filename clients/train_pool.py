@@ -96,7 +96,6 @@ def run_pool(args) -> int:
     st = session.status()
     session.save(out)
     if args.validation:
-        from keyloc.convert.pnp import solve_pnp
         from keyloc.mesh import load_mesh
 
         from .two_stage_settings import choose_and_calibrate, dataset_records
@@ -105,7 +104,7 @@ def run_pool(args) -> int:
 
         def predict(decoder: str, refine: bool, t: int):
             def estimate(image, K, size):
-                return estimate_in_process(model, image, K, t, decoder, refine, solve_pnp)
+                return estimate_in_process(model, image, K, t, decoder, refine)
 
             return dataset_records(args.validation, estimate)
 
@@ -123,36 +122,20 @@ def run_pool(args) -> int:
     return 0
 
 
-def estimate_in_process(model, image, K, t: int, decoder: str, refine: bool, solve_pnp) -> dict:
-    """The Predictor.estimate dict of one image, in this process (TwoStage.predict and solve_pnp)."""
+def estimate_in_process(model, image, K, t: int, decoder: str, refine: bool) -> dict:
+    """The Predictor.estimate dict of one image, in this process: TwoStage.predict and solve_pnp in
+    keyloc.convert.estimate's flow, with the two-stage PnP, minimum score and the unfitted pose confidence."""
     import numpy as np
 
-    from clients.predictor import TWO_STAGE_RANSAC_PX
-    from keyloc.convert.crop import box_from_hull
+    from keyloc.convert import estimate as E
 
-    n = len(model.keypoint_names)
-
-    def once(box=None):
+    def keypoints(box):
         r = model.predict(image, box, t=t, decoder=decoder)
-        if not r["found"]:
-            return r, {"success": False}
-        try:
-            p = solve_pnp(model.keypoints_xyz, r["uv"], K, method="epnp_iterative", ransac=True,
-                          ransac_px=TWO_STAGE_RANSAC_PX, refine="lm")  # fmt: skip
-            pose = {"success": bool(p.success), "R": None if p.R is None else p.R.tolist(),
-                    "t": None if p.t is None else p.t.tolist()}  # fmt: skip
-        except Exception:  # too few keypoints for the solver: no pose
-            pose = {"success": False}
-        return r, pose
+        if r["found"]:
+            # the scale the model applied, where the predict reply of the service states it
+            r["covariance"] = {"scale": np.asarray(r["cov_scale"], np.float64).tolist()}
+        return r
 
-    r, pose = once()
-    if refine and pose["success"]:
-        box = box_from_hull(model.geometry.hull_m, K, np.asarray(pose["R"]), np.asarray(pose["t"]))
-        if box is not None:
-            r2, pose2 = once(box)
-            if r2["found"]:
-                r, pose = r2, pose2
-    if not r["found"]:
-        return {"uv": np.full((n, 2), np.nan), "cov": np.broadcast_to(np.eye(2) * 1e12, (n, 2, 2)).copy(),
-                "score": np.zeros(n), "pose": pose, "found": False}  # fmt: skip
-    return {"uv": r["uv"], "cov": r["cov"], "score": r["score"], "pose": pose, "found": True}
+    xyz = np.asarray(model.keypoints_xyz, np.float64)
+    config = E.EstimateConfig(E.two_stage_spec(), E.TWO_STAGE_MIN_SCORE, refine, model.geometry.hull_m)
+    return E.estimate(keypoints, E.solve_in_process(xyz, K), xyz, K, (image.shape[1], image.shape[0]), config)

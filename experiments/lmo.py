@@ -35,11 +35,10 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("KEYLOC_THREADS", "1")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from keyloc.render.gl import one_thread_env  # noqa: E402
+
+one_thread_env()
 os.environ.setdefault("MPLBACKEND", "Agg")
-for _k in ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-    os.environ.setdefault(_k, "1")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402  (torch before GL: importing torch after a GL context exists has killed the process)
@@ -411,12 +410,12 @@ def _scene_gt(frames: list[D.Frame], obj_id: int):
 
 
 def _records(ctx, frames, preds, xyz, idx, spec_text, cov_method=None):
-    from clients.predictor import PnPSpec
     from keyloc.camera import project
-    from keyloc.convert.pnp import solve_pnp
+    from keyloc.convert import estimate as E
     from keyloc.score.evaluate import TargetRecord
 
-    spec = PnPSpec.parse(spec_text)
+    # the hourglass's keypoints are all given to PnP (no score or on-image selection), as the thesis did
+    config = E.EstimateConfig(E.PnPSpec.parse(spec_text), min_score=-np.inf)
     recs = []
     for f, p in zip(frames, preds):
         uv_gt, _ = project(xyz, f.K, f.R, f.t)
@@ -425,10 +424,8 @@ def _records(ctx, frames, preds, xyz, idx, spec_text, cov_method=None):
             pose = p["pose"]
         else:
             try:
-                res = solve_pnp(
-                    xyz, p["uv"], f.K, method=spec.method, ransac=spec.ransac, ransac_px=spec.ransac_px
-                )
-                pose = res.to_json()
+                est = E.estimate(lambda box, p=p: p, E.solve_in_process(xyz, f.K), xyz, f.K, None, config)
+                pose = est["pose"]
             except Exception as e:  # noqa: BLE001 - a failed PnP is a miss, reported in notes
                 pose = {"success": False, "notes": [str(e)]}
         cov = p["covs"][cov_method][1] if cov_method and cov_method in p.get("covs", {}) else p["cov"]
