@@ -23,7 +23,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REPO, emit  # noqa: E402
 
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from keyloc.render.gl import default_platform  # noqa: E402
+
+default_platform()
 os.environ.setdefault("LP_NUM_THREADS", "1")
 
 

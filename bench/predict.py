@@ -26,8 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("KEYLOC_THREADS", "1")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from keyloc.render.gl import one_thread_env  # noqa: E402
+
+one_thread_env()
 
 import numpy as np  # noqa: E402
 from _common import emit, two_stage_pose_in_process, untrained_two_stage  # noqa: E402

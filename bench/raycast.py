@@ -60,7 +60,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 raycast(mesh, K, R, T, uv[i : i + 1])
                 local.append(time.perf_counter() - t0)
-            w_ms, l_ms = 1000 * statistics.median(wire), 1000 * statistics.median(local)
+            w_ms, l_ms = 1e3 * statistics.median(wire), 1e3 * statistics.median(local)
             emit(
                 "raycast: one click over the protocol",
                 round(w_ms, 3),

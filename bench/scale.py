@@ -19,8 +19,9 @@ import time
 
 from _common import emit
 
-os.environ.setdefault("KEYLOC_THREADS", "1")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from keyloc.render.gl import one_thread_env
+
+one_thread_env()
 
 
 def main() -> None:

@@ -17,7 +17,6 @@ Model: the default hourglass (1 stack, 64 features), 128x128 input, batch 8; fra
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import subprocess
 import sys
@@ -28,10 +27,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REPO, emit  # noqa: E402
 
-os.environ.setdefault("KEYLOC_THREADS", "1")
-for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from keyloc.render.gl import one_thread_env  # noqa: E402
+
+one_thread_env()
 
 N_FRAMES = 32
 NN_CFG = {

@@ -87,14 +87,12 @@ def add_parser(subparsers) -> None:
 
 def set_threads() -> None:
     """One thread per library in this process and in the services it starts (before GL/torch load)."""
-    os.environ.setdefault("KEYLOC_THREADS", "1")
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    os.environ.setdefault("MPLBACKEND", "Agg")
-    from keyloc.control.generate import set_thread_env
+    from keyloc.render.gl import one_thread_env
     from protocol.threads import configure_threads
 
+    one_thread_env()
+    os.environ.setdefault("MPLBACKEND", "Agg")
     configure_threads()
-    set_thread_env()
 
 
 def machine_info() -> dict:

@@ -38,10 +38,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+from keyloc.render.gl import default_platform  # noqa: E402
+
+default_platform()
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import numpy as np  # noqa: E402
+
+from keyloc.pixels import MM_PER_M, on_image  # noqa: E402
 
 NETS = {
     "roked": {"name": "roked", "prior_channels": False},
@@ -271,8 +275,7 @@ def _pnp_add(robot, kps, d: dict, uv: np.ndarray, cov: np.ndarray | None, width:
     add, n_in = [], []
     for i in range(len(uv)):
         n_in.append(int(in_frame_strict(d["uv"][i], width, height).sum()))
-        ok = np.isfinite(uv[i]).all(axis=1) & (uv[i][:, 0] >= -0.5) & (uv[i][:, 0] < width - 0.5)
-        ok &= (uv[i][:, 1] >= -0.5) & (uv[i][:, 1] < height - 0.5)
+        ok = np.isfinite(uv[i]).all(axis=1) & on_image(uv[i], width, height)
         if ok.sum() < 4:
             add.append(np.nan)
             continue
@@ -335,7 +338,7 @@ def merge(out: Path, s: Setup) -> Path:
         add, n_in = _pnp_add(robot, kps, test, uv_t, cov_t, W, H)
         a = KE.dream_add_auc(add, n_in)
         methods[name].update(add_auc=a["add_auc"], add_median_mm=None if a["add_median"] is None
-                             else 1000 * a["add_median"], pnp_found=a["num_pnp_found"],
+                             else MM_PER_M * a["add_median"], pnp_found=a["num_pnp_found"],
                              pnp_possible=a["num_pnp_possible"])  # fmt: skip
         finite = np.sort(add[np.isfinite(add)])
         xs = np.linspace(0, 0.1, 101)
@@ -499,7 +502,7 @@ def markdown(rep: dict) -> str:
         f"- Data: {s['n_train']} train / {s['n_val']} val (calibration) / {s['n_test']} test frames at "
         f"{s['width']}x{s['height']} (f = {s['focal']} px), network input {s['in_w']}x{s['in_h']}, 7 DREAM keypoints.",
         f"- FK prior error model: sigma_q = {s['sigma_q']} rad per joint, sigma_R = {s['sigma_R_deg']} deg, "
-        f"sigma_t = {s['sigma_t_m'] * 1000:.0f} mm (base-to-camera).",
+        f"sigma_t = {s['sigma_t_m'] * MM_PER_M:.0f} mm (base-to-camera).",
         f"- Training: batch {s['batch']}, Adam lr {s['lr']}, from random initialisation (no ImageNet weights offline); "
         f"MC dropout t = {s['mc_t']} at test time.",
         f"- Budget: {_budgets(rep)} of training per net (wall clock); CPU time per piece in the notes below. "

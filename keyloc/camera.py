@@ -31,6 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from keyloc.pixels import intrinsics
+
 
 class CameraFileError(ValueError):
     """A camera file that cannot be read or does not hold valid intrinsics."""
@@ -223,7 +225,7 @@ def load_camera(
             if "cam_K" in d:
                 return camera_from_bop_entry(d, width, height)
             if {"fx", "fy", "cx", "cy", "width", "height"} <= set(d):
-                K = np.array([[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1]], np.float64)
+                K = intrinsics(d["fx"], d["fy"], d["cx"], d["cy"])
                 return Camera(K=K, width=d["width"], height=d["height"])
             if d and all(isinstance(v, dict) and "cam_K" in v for v in d.values()):
                 key = str(entry) if entry is not None else next(iter(d))

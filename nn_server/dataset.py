@@ -25,7 +25,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .trainer import VIS_OUTSIDE, VIS_UNKNOWN, Sample
+from keyloc.pixels import Vis, on_image
+
+from .trainer import Sample
 
 if TYPE_CHECKING:
     from keyloc.formats.bop_reader import Dataset
@@ -160,7 +162,7 @@ def index_dataset(
                 uv, vis = inst.uv, inst.vis
             elif kset is not None:
                 uv, z = project(f.K, inst.R, inst.t, kset.xyz)
-                vis = np.where(z > 0, VIS_UNKNOWN, VIS_OUTSIDE)
+                vis = np.where(z > 0, Vis.UNKNOWN, Vis.OUTSIDE)
             else:
                 raise ValueError(f"{root}: no scene_kp.json and no keypoint set for object {obj_id}")
             prior_uv = prior_valid = None
@@ -215,8 +217,8 @@ class DatasetSamples(Sequence):
         vis = r.vis.copy()
         outside = ~np.all(np.isfinite(r.uv), axis=1)
         uvf = np.nan_to_num(r.uv)
-        outside |= (uvf[:, 0] < -0.5) | (uvf[:, 0] > w - 0.5) | (uvf[:, 1] < -0.5) | (uvf[:, 1] > h - 0.5)
-        vis[outside] = VIS_OUTSIDE
+        outside |= ~on_image(uvf, w, h)
+        vis[outside] = Vis.OUTSIDE
         s = Sample(img, uvf, vis, r.prior_uv, r.prior_valid, r.box, r.frame_id)
         self._cache[i] = s
         if len(self._cache) > self.cache_size:

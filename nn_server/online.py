@@ -84,7 +84,7 @@ class OnlineTrainer:
     def retry_after_ms(self) -> int:
         """About one training step: the time the thread needs to take the next frame off the intake."""
         st = self.step_time_s()
-        return int(min(2000, max(20, 1000 * st))) if st else 50
+        return int(min(2000, max(20, 1e3 * st))) if st else 50
 
     def step_time_s(self) -> float | None:
         return float(np.mean(self._step_times)) if self._step_times else None

@@ -44,7 +44,7 @@ class TwoStageState:
 
     def open_stream(self, job: dict, frames: int | None, lease_timeout_s: float) -> LeaseTable:
         self.close_stream()
-        self.table = LeaseTable({**job, "job_id": f"{int(time.time() * 1000):x}"}, frames, lease_timeout_s)
+        self.table = LeaseTable({**job, "job_id": f"{int(time.time() * 1e3):x}"}, frames, lease_timeout_s)
         return self.table
 
     def close_stream(self) -> None:

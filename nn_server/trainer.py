@@ -28,6 +28,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from keyloc.pixels import Vis, on_image, strict_dataclass
+
 from . import augment as G
 from . import checkpoint as C
 from . import heatmaps as hm
@@ -35,20 +37,6 @@ from .nets.common import build_model, config_from_dict, config_to_dict
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-
-VIS_OUTSIDE, VIS_OCCLUDED, VIS_SELF_OCCLUDED, VIS_VISIBLE, VIS_UNKNOWN = 0, 1, 2, 3, 4
-
-
-def _from_dict(cls: type, d: dict | None) -> object:
-    d = dict(d or {})
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} fields {sorted(unknown)}")
-    for f in dataclasses.fields(cls):
-        if f.name in d and isinstance(d[f.name], list):
-            d[f.name] = tuple(d[f.name])
-    return cls(**d)
 
 
 def _to_dict(obj: object) -> dict:
@@ -74,7 +62,7 @@ class InputConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> InputConfig:
-        return _from_dict(cls, d)  # type: ignore[return-value]
+        return strict_dataclass(cls, d)  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -126,7 +114,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> TrainConfig:
-        return _from_dict(cls, d)  # type: ignore[return-value]
+        return strict_dataclass(cls, d)  # type: ignore[return-value]
 
 
 @dataclass
@@ -307,7 +295,7 @@ class Trainer:
         tc = self.train_cfg
         hw = s.image.shape[:2]
         vis = np.asarray(s.vis).astype(np.int64)
-        in_img = vis != VIS_OUTSIDE
+        in_img = vis != Vis.OUTSIDE
         if train:
             box = s.box
             if self.input_cfg.mode == "crop":
@@ -325,9 +313,9 @@ class Trainer:
         img = G.warp(s.image, A, self.input_hw)
         uv = G.apply_affine(A, s.uv)
         h, w = self.input_hw
-        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+        inside = on_image(uv, w, h)
         valid = np.isin(vis, tc.target_vis) & inside
-        visible = (vis == VIS_VISIBLE) & inside
+        visible = (vis == Vis.VISIBLE) & inside
         prior_uv = prior_valid = None
         if self.model.uses_priors:
             if s.prior_uv is not None:
@@ -505,7 +493,7 @@ class Trainer:
         errs = []
         for s in samples:
             r = self.predict_arrays(s.image, s.prior_uv, s.prior_valid, s.box)
-            vis = np.asarray(s.vis) == VIS_VISIBLE
+            vis = np.asarray(s.vis) == Vis.VISIBLE
             errs.append(np.linalg.norm(r["uv"] - s.uv, axis=1)[vis])
         e = np.concatenate(errs) if errs else np.zeros(0)
         res = {f"pck@{t:g}px": float((e <= t).mean()) if e.size else float("nan") for t in thresholds}

@@ -96,9 +96,7 @@ class Client:
                 return reply.result, reply.buffers
             err = reply.error
             if err.get("code") == "busy" and time.monotonic() < give_up_at:
-                time.sleep(
-                    min(max(err.get("retry_after_ms", 100), 10) / 1000.0, give_up_at - time.monotonic())
-                )
+                time.sleep(min(max(err.get("retry_after_ms", 100), 10) * 1e-3, give_up_at - time.monotonic()))
                 id = None
                 continue
             raise RemoteError(op, err)
@@ -127,7 +125,7 @@ class Client:
                 if left <= 0:
                     break
                 # a receive timeout rather than poll(): one call fewer per round trip on the hot path
-                sock.setsockopt(zmq.RCVTIMEO, int(left * 1000) + 1)
+                sock.setsockopt(zmq.RCVTIMEO, int(left * 1e3) + 1)
                 try:
                     reply_frames = sock.recv_multipart(copy=False)
                 except zmq.Again:

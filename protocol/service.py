@@ -341,7 +341,7 @@ class Service:
             return
         # a long op
         if self._long_running is not None:
-            elapsed_ms = int((time.monotonic() - self._long_started) * 1000)
+            elapsed_ms = int((time.monotonic() - self._long_started) * 1e3)
             err = OpError(
                 "busy",
                 f"{msg.op}: a long op ({self._long_running}) is running; retry later",

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS")
+from keyloc.render.gl import THREAD_VARS, default_platform
 
 
 def configure_threads(use_torch: bool = False) -> int | None:
@@ -19,7 +19,7 @@ def configure_threads(use_torch: bool = False) -> int | None:
     if not n:
         return None
     k = max(1, int(n))
-    for var in _VARS:
+    for var in THREAD_VARS:
         os.environ[var] = str(k)
     if use_torch:
         import torch
@@ -36,8 +36,8 @@ def shared_machine_env(threads: int = 1) -> dict[str, str]:
     """Environment for a child service that shares the machine with others."""
     env = dict(os.environ)
     env["KEYLOC_THREADS"] = str(threads)
-    for var in _VARS:
+    for var in THREAD_VARS:
         env[var] = str(threads)
-    env.setdefault("PYOPENGL_PLATFORM", "egl")
+    default_platform(env)
     env["KEYLOC_EXIT_WITH_PARENT"] = "1"  # see protocol/service.py
     return env

@@ -244,7 +244,7 @@ class Feeder:
                         self.sent += 1
                         break
                     self.refused += 1
-                    time.sleep(max(1, int(res.get("retry_after_ms", 100))) / 1000.0)
+                    time.sleep(max(1, int(res.get("retry_after_ms", 100))) * 1e-3)
         finally:
             client.close()
 
@@ -290,7 +290,7 @@ class Feeder:
                     self.state = {"none": "idle", "wait": "waiting for work"}.get(
                         res.get("state"), res.get("state")
                     )
-                    time.sleep(res.get("retry_after_ms", 500) / 1000.0)
+                    time.sleep(res.get("retry_after_ms", 500) * 1e-3)
                     continue
                 job = res["job"]
                 if renderer is None or renderer.job.get("job_id") != job.get("job_id"):

@@ -33,6 +33,7 @@ from keyloc.keypoints import (
     save_keypoints,
     validate_against_mesh,
 )
+from keyloc.pixels import VIS_NAMES
 from protocol.client import Client
 from protocol.errors import RemoteError, ServiceTimeout
 
@@ -56,7 +57,6 @@ MAX_NAME_CHARS = 64
 MAX_KEYPOINTS = 1000
 # anti-aliased RGB on a neutral grey, a little brighter than the op's default ambient light
 RENDER_OPTIONS = {"antialias": True, "bg_color": [70, 76, 82], "ambient": [0.45, 0.45, 0.45]}
-VIS_NAMES = {0: "outside", 1: "occluded", 2: "self-occluded", 3: "visible", 4: "unknown"}
 
 
 class UserError(Exception):

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from keyloc.pixels import intrinsics
+
 DEFAULT_WIDTH, DEFAULT_HEIGHT, DEFAULT_F = 640, 480, 600.0
 FILL = 0.85  # the initial view fits the bounding sphere in 85 % of the image's smaller side
 ZOOM_LIMITS = (0.05, 20.0)  # distance, as a multiple of the initial distance
@@ -87,9 +89,7 @@ class OrbitView:
 
     @property
     def K(self) -> np.ndarray:
-        return np.array(
-            [[self.f, 0.0, (self.width - 1) / 2], [0.0, self.f, (self.height - 1) / 2], [0.0, 0.0, 1.0]]
-        )
+        return intrinsics(self.f, self.f, (self.width - 1) / 2, (self.height - 1) / 2)
 
     @property
     def t(self) -> np.ndarray:

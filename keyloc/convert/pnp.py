@@ -52,6 +52,7 @@ import cv2
 import numpy as np
 
 from keyloc.convert import refine as _refine
+from keyloc.pixels import on_image
 
 METHODS = ("epnp_iterative", "iterative", "epnp", "sqpnp", "p3p", "ap3p", "ippe", "dls", "upnp")
 REFINES = (None, "lm", "weighted")
@@ -127,8 +128,8 @@ def select_keypoints(
 ) -> np.ndarray:
     """Indices of the keypoints to keep for PnP: finite uv, score ≥ min_score, on the image, visible.
 
-    image_size is (width, height); a pixel-centre uv is on the image when −0.5 − margin ≤ u ≤ W − 0.5 + margin
-    (same for v with H): the image area spans [−0.5, W − 0.5] × [−0.5, H − 0.5] in keyloc's pixel convention.
+    image_size is (width, height); a pixel-centre uv is on the image by keyloc.pixels.on_image (the image area
+    spans [−0.5, W − 0.5) × [−0.5, H − 0.5), widened by margin_px).
     visible is a bool mask (e.g. the network's visible_pred); None keeps all.
     """
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
@@ -137,10 +138,7 @@ def select_keypoints(
         s = np.asarray(scores, dtype=np.float64).ravel()
         keep &= np.isfinite(s) & (s >= min_score)
     if image_size is not None:
-        w, h = image_size
-        lo = -0.5 - margin_px
-        keep &= (uv[:, 0] >= lo) & (uv[:, 0] <= w - 0.5 + margin_px)
-        keep &= (uv[:, 1] >= lo) & (uv[:, 1] <= h - 0.5 + margin_px)
+        keep &= on_image(uv, image_size[0], image_size[1], margin_px)
     if visible is not None:
         keep &= np.asarray(visible, dtype=bool).ravel()
     return np.flatnonzero(keep).astype(np.int64)

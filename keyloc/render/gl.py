@@ -45,6 +45,7 @@ import contextlib
 import ctypes.util
 import os
 import threading
+from collections.abc import MutableMapping
 
 import numpy as np
 
@@ -74,6 +75,36 @@ def _loadable(lib: str) -> bool:
 def platform_available(name: str) -> bool:
     """True when the shared libraries of headless GL platform `name` ("egl" or "osmesa") can be loaded."""
     return all(_loadable(lib) for lib in _PROBES[name])
+
+
+# One thread per library per process: on a shared 2-core machine, spinning worker threads of llvmpipe (LP_),
+# OpenMP and BLAS slow every co-located process down (docs/guide/control.md, protocol/threads.py).
+THREAD_VARS = (
+    "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "LP_NUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
+
+
+def default_platform(env: MutableMapping[str, str] | None = None) -> None:
+    """Default PYOPENGL_PLATFORM to "egl" in env (os.environ when None) where it is unset: for this process or
+    a child before OpenGL is imported (select_platform, at the first render, probes and may pick OSMesa)."""
+    (os.environ if env is None else env).setdefault("PYOPENGL_PLATFORM", "egl")
+
+
+def one_thread_env(env: MutableMapping[str, str] | None = None, overwrite: bool = False) -> None:
+    """KEYLOC_THREADS=1, one thread for every library of THREAD_VARS and the GL platform default in env
+    (os.environ when None), each kept where already set unless overwrite. Call before OpenGL, OpenCV or torch
+    are imported."""
+    env = os.environ if env is None else env
+    for var in ("KEYLOC_THREADS", *THREAD_VARS):
+        if overwrite:
+            env[var] = "1"
+        else:
+            env.setdefault(var, "1")
+    default_platform(env)
 
 
 def select_platform() -> str:
