@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from keyloc.pixels import MM_PER_M
+
 SUPPORTED_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl")
 AUTO_MM_DIAMETER = 10.0  # file units; above this, a unitless file is taken to be in millimetres
 # The diameters (metres) of the objects keyloc is for. Outside it the units are almost surely wrong (a mm file
@@ -45,7 +47,7 @@ def implausible_size(diameter_m: float, units: str) -> str | None:
     lo, hi = PLAUSIBLE_DIAMETER_M
     if lo <= diameter_m <= hi:
         return None
-    other, as_other = ("mm", diameter_m / 1000.0) if units == "m" else ("m", diameter_m * 1000.0)
+    other, as_other = ("mm", diameter_m / MM_PER_M) if units == "m" else ("m", diameter_m * MM_PER_M)
     return (
         f"diameter {diameter_m:.4g} m (read as {units}) is outside the plausible range 1 mm - 20 m for an object; "
         f"the units are probably wrong (read as {other} it would be {as_other:.4g} m)"

@@ -34,6 +34,8 @@ import cv2
 import numpy as np
 from PIL import Image
 
+from keyloc.pixels import MM_PER_M, intrinsics
+
 SEED = 2026
 NAME = "default_object"
 TILE = 128  # px per face tile
@@ -53,7 +55,7 @@ CYL_R = 0.009
 CYL_H = 0.022
 
 DEFAULT_CAMERA = {  # RealSense D4xx colour stream class, 640x480
-    "K": [[615.0, 0.0, 319.5], [0.0, 615.0, 239.5], [0.0, 0.0, 1.0]],
+    "K": intrinsics(615.0, 615.0, 319.5, 239.5).tolist(),
     "width": 640,
     "height": 480,
     "dist": [],
@@ -291,7 +293,7 @@ def license_text(seed: int, geom: dict) -> str:
         "Nothing in these files comes from another source. Regenerate them with:\n"
         "    python scripts/make_default_object.py\n"
         "\n"
-        f"Units: metres. Size: {size[0] * 1000:.1f} x {size[1] * 1000:.1f} x {size[2] * 1000:.1f} mm "
+        f"Units: metres. Size: {size[0] * MM_PER_M:.1f} x {size[1] * MM_PER_M:.1f} x {size[2] * MM_PER_M:.1f} mm "
         f"(bounding box), {len(v)} vertices, {len(geom['triangles'])} triangles.\n"
         "\n"
         "Licence: CC0 1.0 Universal (public domain dedication).\n"

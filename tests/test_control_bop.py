@@ -6,13 +6,12 @@ import numpy as np
 import pytest
 
 from keyloc.formats.bop_reader import (
-    VIS_UNKNOWN,
-    VIS_VISIBLE,
     Dataset,
     bbox_of_points,
     load_semantic_keypoints,
     render_visibility,
 )
+from keyloc.pixels import Vis
 
 
 @pytest.fixture(scope="module")
@@ -57,13 +56,13 @@ def test_lmo_visibility_is_unknown_unless_renders_decide(lmo, lmo_meshes, shared
             out = render_visibility(f, lmo_meshes, kps, r)
             assert set(out) == {inst.gt_id for inst in f.instances}
             for gt_id, (_uv, z, vis) in out.items():
-                assert VIS_VISIBLE not in vis  # the benchvise is not annotated: never sure a point is seen
+                assert Vis.VISIBLE not in vis  # the benchvise is not annotated: never sure a point is seen
                 codes += vis.tolist()
                 inst = f.instances[gt_id]
                 X = kps[inst.obj_id] @ inst.R.T + inst.t
                 assert np.allclose(z, X[:, 2])
     codes = np.asarray(codes)
-    assert (codes == VIS_UNKNOWN).any() and (codes == 2).any() and (codes == 1).any()
+    assert (codes == Vis.UNKNOWN).any() and (codes == 2).any() and (codes == 1).any()
 
 
 def test_textured_model_ply_carries_texture_file(shared_data, tmp_path):

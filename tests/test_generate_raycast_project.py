@@ -10,14 +10,10 @@ from scipy import ndimage
 
 from keyloc.camera import pixel_rays
 from keyloc.generate.project import (
-    VIS_OCCLUDED,
-    VIS_OUTSIDE,
-    VIS_SELF_OCCLUDED,
-    VIS_UNKNOWN,
-    VIS_VISIBLE,
     project_keypoints,
 )
 from keyloc.generate.raycast import raycast
+from keyloc.pixels import Vis
 from keyloc.render.renderer import Renderer, SceneObject
 
 W, H = 640, 480
@@ -105,23 +101,23 @@ def test_projection_visibility_codes(renderer):
     # box (object 1): front face centre visible, back face centre self-occluded; far off-axis: outside
     box_pts = np.array([[0.0, 0.0, -0.05], [0.0, 0.0, 0.05], [0.02, 0.03, -0.05], [5.0, 0.0, 0.0]])
     _, _, vis = project_keypoints(box_pts, K_ASYM, objs[0].R, objs[0].t, res.depth, res.instance, 1, tol=1e-3)
-    assert vis.tolist() == [VIS_VISIBLE, VIS_SELF_OCCLUDED, VIS_VISIBLE, VIS_OUTSIDE]
+    assert vis.tolist() == [Vis.VISIBLE, Vis.SELF_OCCLUDED, Vis.VISIBLE, Vis.OUTSIDE]
     # floor (object 2): a point behind the box is occluded by it, one beside it is visible
     floor_pts = np.array([[0.0, 0.0, 0.0], [0.25, 0.2, 0.0]])
     depth_self = renderer.render_depth([objs[1]], K_ASYM)
     uv, z, vis = project_keypoints(
         floor_pts, K_ASYM, objs[1].R, objs[1].t, res.depth, res.instance, 2, tol=1e-3, depth_self=depth_self
     )
-    assert vis.tolist() == [VIS_OCCLUDED, VIS_VISIBLE]
+    assert vis.tolist() == [Vis.OCCLUDED, Vis.VISIBLE]
     np.testing.assert_allclose(z, [1.0, 1.0])
     _, _, vis2 = project_keypoints(
         floor_pts, K_ASYM, objs[1].R, objs[1].t, res.depth, res.instance, 2, tol=1e-3
     )
-    assert vis2.tolist() == [VIS_OCCLUDED, VIS_VISIBLE]  # without depth_self: the box is in front
+    assert vis2.tolist() == [Vis.OCCLUDED, Vis.VISIBLE]  # without depth_self: the box is in front
 
 
 def test_projection_without_depth_is_unknown_inside_the_image():
     pts = np.array([[0.0, 0.0, 1.0], [3.0, 0.0, 1.0]])
     uv, z, vis = project_keypoints(pts, K_ASYM, np.eye(3), np.zeros(3), width=W, height=H)
-    assert vis.tolist() == [VIS_UNKNOWN, VIS_OUTSIDE]
+    assert vis.tolist() == [Vis.UNKNOWN, Vis.OUTSIDE]
     assert uv[0].tolist() == [300.25, 251.75]

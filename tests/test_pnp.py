@@ -225,11 +225,14 @@ def test_projection_jacobian_matches_finite_differences_of_the_left_perturbation
 
 
 def test_select_keypoints_drops_low_scores_off_image_nan_and_invisible():
-    uv = np.array([[10, 10], [-0.6, 5], [639.5, 479.5], [640.0, 5], [np.nan, 3], [50, 60], [70, 80]])
-    scores = np.array([0.9, 0.9, 0.9, 0.9, 0.9, 0.05, 0.9])
-    visible = np.array([1, 1, 1, 1, 1, 1, 0], bool)
+    # the image spans [-0.5, 639.5) x [-0.5, 479.5) (keyloc.pixels.on_image): 639.5 is the far edge, off it
+    uv = np.array(
+        [[10, 10], [-0.6, 5], [639.49, 479.49], [639.5, 5], [np.nan, 3], [50, 60], [70, 80], [-0.5, -0.5]]
+    )
+    scores = np.array([0.9, 0.9, 0.9, 0.9, 0.9, 0.05, 0.9, 0.9])
+    visible = np.array([1, 1, 1, 1, 1, 1, 0, 1], bool)
     keep = select_keypoints(uv, scores, min_score=0.1, image_size=(640, 480), visible=visible)
-    assert keep.tolist() == [0, 2]
+    assert keep.tolist() == [0, 2, 7]
 
 
 def _anisotropic_trial(seed: int, sigma_major: float = 2.0, ratio: float = 5.0):

@@ -31,20 +31,12 @@ import numpy as np
 
 from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame
 from keyloc.formats.bop_writer import DEPTH_SCALE, FRAMES_PER_SCENE, DatasetWriter, scene_and_image
+from keyloc.render.gl import THREAD_VARS, default_platform
 
 if TYPE_CHECKING:
     from keyloc.mesh import LoadedMesh
 
 KEYLOC_DATASET_FORMAT = "keyloc.dataset"
-THREAD_ENV = {
-    # One thread per library per process: on a shared machine, spinning worker threads of llvmpipe, OpenMP
-    # and BLAS slow every co-located process down (see docs/guide/control.md).
-    "LP_NUM_THREADS": "1",
-    "OMP_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "NUMEXPR_NUM_THREADS": "1",
-}
 
 
 class GenerateError(RuntimeError):
@@ -52,13 +44,15 @@ class GenerateError(RuntimeError):
 
 
 def set_thread_env(overwrite: bool = False) -> None:
-    """Thread counts for a renderer process; call before OpenGL/OpenCV are imported."""
-    for k, v in THREAD_ENV.items():
+    """Thread counts for a renderer process (one per library, keyloc.render.gl.THREAD_VARS: spinning worker
+    threads of llvmpipe, OpenMP and BLAS slow co-located processes down) and the GL platform default; call
+    before OpenGL/OpenCV are imported."""
+    for var in THREAD_VARS:
         if overwrite:
-            os.environ[k] = v
+            os.environ[var] = "1"
         else:
-            os.environ.setdefault(k, v)
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+            os.environ.setdefault(var, "1")
+    default_platform()
 
 
 def keyloc_version() -> str:

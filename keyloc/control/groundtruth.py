@@ -25,6 +25,7 @@ import trimesh
 
 from keyloc.control.backgrounds import random_texture, render_background
 from keyloc.control.randomize import FrameParams
+from keyloc.pixels import on_image
 
 EMPTY_BOX = [-1, -1, -1, -1]
 
@@ -339,13 +340,5 @@ def render_frame(
 
 def inside_image(uv: np.ndarray, width: int, height: int) -> np.ndarray:
     """True where (u, v) lies on the image: pixel centres 0..W-1, so the image spans [-0.5, W - 0.5)."""
-    u, v = uv[:, 0], uv[:, 1]
     with np.errstate(invalid="ignore"):
-        return (
-            np.isfinite(u)
-            & np.isfinite(v)
-            & (u >= -0.5)
-            & (u < width - 0.5)
-            & (v >= -0.5)
-            & (v < height - 0.5)
-        )
+        return np.isfinite(uv).all(axis=1) & on_image(uv, width, height)

@@ -38,12 +38,12 @@ from keyloc.formats.pool import (
     POOL_FORMAT,
     POOL_VERSION,
     SHARD_SIZE,
-    VIS_OUTSIDE,
     PoolView,
     finished_shards,
     shard_range,
     write_shard,
 )
+from keyloc.pixels import Vis
 
 TILE = 64  # llvmpipe's rasterizer tile: windows on this grid reproduce the full render (module doc)
 
@@ -146,7 +146,7 @@ def render_view(
         origin = (x0 + xa, y0 + ya)
         box = np.array([x0 + xa, y0 + ya, x0 + xb, y0 + yb], np.float64)
         _, _, vis = keypoint_ground_truth(kp_xyz, R, t, Kw, obj, res.instance, 0)
-        vis = np.where((z > 0) & inside_image(uv, W, H), vis, VIS_OUTSIDE).astype(np.int64)
+        vis = np.where((z > 0) & inside_image(uv, W, H), vis, Vis.OUTSIDE).astype(np.int64)
     return PoolView(
         index=int(index),
         rgba=rgba,

@@ -58,6 +58,7 @@ from keyloc.formats.bop_writer import (
     atomic_write_json,
     scene_and_image,
 )
+from keyloc.pixels import intrinsics, on_image
 
 JOINT_MODES = ("uniform", "working")
 MESH_KINDS = ("collision", "visual")
@@ -133,7 +134,7 @@ class RobotGenerateConfig:
         return RandomizationConfig.from_json(json_ready(d))
 
     def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        return intrinsics(self.fx, self.fy, self.cx, self.cy)
 
     def error_model(self):
         from keyloc.convert.robot import KinematicErrorModel
@@ -248,8 +249,7 @@ def sample_camera(
         t = -R @ eye
         xc = points_base @ R.T + t
         uv = xc[:, :2] / xc[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
-        inside = (xc[:, 2] > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < config.width - 0.5)
-        inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] < config.height - 0.5)
+        inside = (xc[:, 2] > 0) & on_image(uv, config.width, config.height)
         if int(inside.sum()) >= min(config.min_keypoints_in_frame, len(points_base)):
             break
     info = {

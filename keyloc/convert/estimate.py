@@ -30,7 +30,14 @@ import numpy as np
 
 from keyloc.convert import confidence as conf
 from keyloc.convert.crop import box_from_hull
-from keyloc.convert.pnp import DEFAULT_METHOD, DEFAULT_RANSAC_PX, METHODS, PnPError, select_keypoints, solve_pnp
+from keyloc.convert.pnp import (
+    DEFAULT_METHOD,
+    DEFAULT_RANSAC_PX,
+    METHODS,
+    PnPError,
+    select_keypoints,
+    solve_pnp,
+)
 
 COV_FLOOR_PX2 = 1.0 / 12.0  # the variance of a uniform one-pixel quantisation error
 # A "no keypoint" covariance: finite and huge, so it lies outside every Mahalanobis radius (precision@s).

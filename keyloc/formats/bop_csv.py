@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from keyloc.pixels import MM_PER_M
+
 COLUMNS = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
 HEADER = ",".join(COLUMNS)
-MM_PER_M = 1000.0
 # bop_toolkit's eval_bop19_pose.py: estimates of one image must report the same time within 1 ms.
 TIME_TOLERANCE_S = 0.001
 

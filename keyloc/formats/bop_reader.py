@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-VIS_OUTSIDE, VIS_OCCLUDED, VIS_SELF_OCCLUDED, VIS_VISIBLE, VIS_UNKNOWN = 0, 1, 2, 3, 4
+from keyloc.pixels import MM_PER_M, Vis
 
 
 class DatasetError(ValueError):
@@ -178,7 +178,7 @@ class Dataset:
                 obj_id=int(g["obj_id"]),
                 gt_id=gt_id,
                 R=np.asarray(g["cam_R_m2c"], dtype=np.float64).reshape(3, 3),
-                t=np.asarray(g["cam_t_m2c"], dtype=np.float64).reshape(3) / 1000.0,
+                t=np.asarray(g["cam_t_m2c"], dtype=np.float64).reshape(3) / MM_PER_M,
             )
             if s["info"] is not None and key in s["info"]:
                 gi = s["info"][key][gt_id]
@@ -199,7 +199,7 @@ class Dataset:
             # priors are listed per annotated instance, in gt order
             for inst, p in zip(insts, s["prior"][key]):
                 inst.prior_R = np.asarray(p["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
-                inst.prior_t = np.asarray(p["cam_t_m2c"], dtype=np.float64).reshape(3) / 1000.0
+                inst.prior_t = np.asarray(p["cam_t_m2c"], dtype=np.float64).reshape(3) / MM_PER_M
         rand = s["rand"].get(key) if s["rand"] is not None else None
         return Frame(
             self.split, scene_id, im_id, K, float(cam.get("depth_scale", 1.0)), rgb, depth, insts, rand
@@ -218,7 +218,7 @@ class Dataset:
         d = cv2.imread(str(frame.depth_path), cv2.IMREAD_UNCHANGED)
         if d is None:
             raise DatasetError(f"{frame.depth_path}: unreadable depth image")
-        return (d.astype(np.float64) * frame.depth_scale / 1000.0).astype(np.float32)
+        return (d.astype(np.float64) * frame.depth_scale / MM_PER_M).astype(np.float32)
 
     def load_mask(self, frame: Frame, gt_id: int, visible: bool = False) -> np.ndarray | None:
         """bool HxW mask (full or visible part) of instance gt_id, or None when the dataset has no masks."""
@@ -257,7 +257,7 @@ def load_semantic_keypoints(path: str | Path, dataset: str = "lmo") -> dict[int,
     d = _read_json(Path(path))
     if dataset not in d:
         raise DatasetError(f"{path}: no {dataset!r} entry")
-    return {int(k): np.asarray(v, dtype=np.float64).reshape(-1, 3) / 1000.0 for k, v in d[dataset].items()}
+    return {int(k): np.asarray(v, dtype=np.float64).reshape(-1, 3) / MM_PER_M for k, v in d[dataset].items()}
 
 
 def bbox_of_points(uv: np.ndarray) -> list[float]:
@@ -294,6 +294,6 @@ def render_visibility(
         uv, z, vis = keypoint_ground_truth(
             keypoints[inst.obj_id], inst.R, inst.t, frame.K, objects, res.instance, k
         )
-        vis = np.where(vis == VIS_VISIBLE, VIS_UNKNOWN, vis)
+        vis = np.where(vis == Vis.VISIBLE, Vis.UNKNOWN, vis)
         out[inst.gt_id] = (uv, z, vis)
     return out

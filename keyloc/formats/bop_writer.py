@@ -31,6 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from keyloc.pixels import MM_PER_M
+
 FRAMES_PER_SCENE = 1000
 DEPTH_SCALE = 0.1  # depth PNG value = depth_mm / DEPTH_SCALE
 RECORDS_DIR = "keyloc_frames"
@@ -94,7 +96,7 @@ def encode_png(img: np.ndarray) -> bytes:
 def depth_to_png16(depth_m: np.ndarray, depth_scale: float = DEPTH_SCALE) -> np.ndarray:
     """uint16 depth image: round(depth_mm / depth_scale); 0 where there is no surface or where the value does
     not fit 16 bits (beyond 6.5535 m at depth_scale 0.1)."""
-    v = np.rint(depth_m.astype(np.float64) * 1000.0 / depth_scale)
+    v = np.rint(depth_m.astype(np.float64) * MM_PER_M / depth_scale)
     v[(v > 65535) | ~np.isfinite(v) | (depth_m <= 0)] = 0
     return v.astype(np.uint16)
 
@@ -124,7 +126,7 @@ def write_model_ply(path: str | Path, mesh, texture_name: str | None = None) -> 
     (PNG). trimesh's own PLY export writes neither the comment nor the image. Returns the written paths.
     """
     path = Path(path)
-    v = np.asarray(mesh.vertices, dtype=np.float64) * 1000.0
+    v = np.asarray(mesh.vertices, dtype=np.float64) * MM_PER_M
     f = np.asarray(mesh.faces, dtype=np.int32)
     n = np.asarray(mesh.vertex_normals, dtype=np.float64)
     tex = _texture_image(mesh)
@@ -194,10 +196,10 @@ def write_model_ply(path: str | Path, mesh, texture_name: str | None = None) -> 
 
 def models_info_entry(mesh, diameter_m: float) -> dict:
     """A models_info.json entry in mm. keyloc models keep the input frame, so min_* is not -size_*/2."""
-    v = np.asarray(mesh.vertices, dtype=np.float64) * 1000.0
+    v = np.asarray(mesh.vertices, dtype=np.float64) * MM_PER_M
     lo, hi = v.min(axis=0), v.max(axis=0)
     return {
-        "diameter": float(diameter_m * 1000.0),
+        "diameter": float(diameter_m * MM_PER_M),
         "min_x": float(lo[0]),
         "min_y": float(lo[1]),
         "min_z": float(lo[2]),
@@ -221,7 +223,7 @@ def frame_record(frame_gt, params_json: dict, depth_scale: float = DEPTH_SCALE) 
         gt.append(
             {
                 "cam_R_m2c": np.asarray(inst.R, dtype=np.float64).reshape(9).tolist(),
-                "cam_t_m2c": (np.asarray(inst.t, dtype=np.float64) * 1000.0).tolist(),
+                "cam_t_m2c": (np.asarray(inst.t, dtype=np.float64) * MM_PER_M).tolist(),
                 "obj_id": int(inst.obj_id),
             }
         )
@@ -248,7 +250,7 @@ def frame_record(frame_gt, params_json: dict, depth_scale: float = DEPTH_SCALE) 
             prior.append(
                 {
                     "cam_R_m2c": np.asarray(inst.prior_R, dtype=np.float64).reshape(9).tolist(),
-                    "cam_t_m2c": (np.asarray(inst.prior_t, dtype=np.float64) * 1000.0).tolist(),
+                    "cam_t_m2c": (np.asarray(inst.prior_t, dtype=np.float64) * MM_PER_M).tolist(),
                     "obj_id": int(inst.obj_id),
                 }
             )

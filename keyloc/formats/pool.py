@@ -38,7 +38,6 @@ import numpy as np
 POOL_FORMAT = "keyloc.pool"
 POOL_VERSION = 1
 SHARD_SIZE = 64
-VIS_OUTSIDE, VIS_SELF_OCCLUDED, VIS_VISIBLE = 0, 2, 3
 
 
 class PoolError(ValueError):

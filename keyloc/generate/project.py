@@ -21,8 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from keyloc.camera import project
-
-VIS_OUTSIDE, VIS_OCCLUDED, VIS_SELF_OCCLUDED, VIS_VISIBLE, VIS_UNKNOWN = 0, 1, 2, 3, 4
+from keyloc.pixels import Vis, on_image
 
 
 def depth_tolerance(diameter: float) -> float:
@@ -32,9 +31,8 @@ def depth_tolerance(diameter: float) -> float:
 
 def in_image(uv: np.ndarray, z: np.ndarray, width: int, height: int) -> np.ndarray:
     """(N,) bool: in front of the camera and inside the image, whose pixels span [-0.5, W - 0.5) x [-0.5, H - 0.5)."""
-    u, v = uv[:, 0], uv[:, 1]
     with np.errstate(invalid="ignore"):
-        return (z > 0) & (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
+        return (z > 0) & on_image(uv, width, height)
 
 
 def _neighbours(uv: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -60,7 +58,7 @@ def visibility(
     z = np.asarray(z, np.float64).reshape(-1)
     n = len(z)
     if depth is None:
-        return np.full(n, VIS_UNKNOWN, np.int32)
+        return np.full(n, Vis.UNKNOWN, np.int32)
     height, width = depth.shape
     inside = in_image(uv, z, width, height)
     vis = np.zeros(n, np.int32)
@@ -82,7 +80,7 @@ def visibility(
         dn = depth[vn, un].astype(np.float64)
         inst_n = instance[vn, un] if instance is not None else np.full(len(idx), obj_index)
         occluded = ~visible & (inst_n != obj_index) & (inst_n > 0) & (dn < z[idx] - tol)
-    vis[idx] = np.where(visible, VIS_VISIBLE, np.where(occluded, VIS_OCCLUDED, VIS_SELF_OCCLUDED))
+    vis[idx] = np.where(visible, Vis.VISIBLE, np.where(occluded, Vis.OCCLUDED, Vis.SELF_OCCLUDED))
     return vis
 
 
@@ -109,5 +107,5 @@ def project_keypoints(
         return uv, z, visibility(uv, z, depth, instance, obj_index, tol, depth_self)
     if width is None or height is None:
         raise ValueError("without a depth buffer, pass width and height")
-    vis = np.where(in_image(uv, z, width, height), VIS_UNKNOWN, VIS_OUTSIDE).astype(np.int32)
+    vis = np.where(in_image(uv, z, width, height), Vis.UNKNOWN, Vis.OUTSIDE).astype(np.int32)
     return uv, z, vis

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from keyloc.pixels import MM_PER_M
 from keyloc.robot import Robot
 
 MIN_SEPARATION_M = 1e-3
@@ -67,7 +68,7 @@ def joint_origin_keypoints(
             dmin = np.linalg.norm(sub[:, a] - sub[:, b], axis=-1).min()
             if dmin < min_separation_m:
                 raise ValueError(
-                    f"keypoints on {links[keep[a]]} and {links[keep[b]]} come within {dmin * 1000:.2f} mm"
+                    f"keypoints on {links[keep[a]]} and {links[keep[b]]} come within {dmin * MM_PER_M:.2f} mm"
                 )
     return kps
 

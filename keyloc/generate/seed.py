@@ -45,6 +45,7 @@ from scipy import ndimage
 from keyloc.generate.raycast import raycast, visible_from
 from keyloc.geometry import uniform_rotation
 from keyloc.keypoints import Keypoint, KeypointSet, MeshRef, Seeder
+from keyloc.pixels import MM_PER_M, intrinsics
 
 METHODS = ("random", "fps", "orb", "sift", "surf")
 VIEW_SIZE = 480
@@ -78,7 +79,7 @@ def sample_views(
     c = (b[0] + b[1]) / 2
     radius = float(np.linalg.norm(b[1] - b[0]) / 2)
     dist = radius / (0.7 * (size / 2) / VIEW_F)
-    K = np.array([[VIEW_F, 0, (size - 1) / 2], [0, VIEW_F, (size - 1) / 2], [0, 0, 1]])
+    K = intrinsics(VIEW_F, VIEW_F, (size - 1) / 2, (size - 1) / 2)
     i = np.arange(n_views) + 0.5
     phi = np.arccos(1 - 2 * i / n_views)
     theta = np.pi * (1 + 5**0.5) * i
@@ -442,4 +443,4 @@ def import_keypoints(loaded, xyz_m: np.ndarray, names: list[str] | None = None) 
 def read_kpts3d_json(path: str | Path, dataset: str, obj_id: int) -> np.ndarray:
     """The hand-annotated semantic keypoints file of Schmeckpeper et al. ({dataset: {obj_id: [[x,y,z] mm]}}) in m."""
     d = json.loads(Path(path).read_text())
-    return np.asarray(d[dataset][str(obj_id)], np.float64) / 1000.0
+    return np.asarray(d[dataset][str(obj_id)], np.float64) / MM_PER_M

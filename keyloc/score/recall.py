@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from keyloc.formats.bop_csv import BopEstimate
+from keyloc.pixels import MM_PER_M
 from keyloc.score import pose_error as pe
 
 MSSD_THRESHOLDS = np.arange(0.05, 0.51, 0.05)  # fractions of the diameter
@@ -78,7 +79,7 @@ def load_bop_scene(scene_dir: str | Path, width: int = 640, height: int = 480) -
             GtInstance(
                 obj_id=int(g["obj_id"]),
                 R=np.asarray(g["cam_R_m2c"], np.float64).reshape(3, 3),
-                t=np.asarray(g["cam_t_m2c"], np.float64).reshape(3) / 1000.0,
+                t=np.asarray(g["cam_t_m2c"], np.float64).reshape(3) / MM_PER_M,
                 visib_fract=float(inf.get("visib_fract", 1.0)),
             )
             for g, inf in zip(lst, infos)

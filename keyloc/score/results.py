@@ -36,6 +36,7 @@ import numpy as np
 
 from keyloc.convert.symmetry import MAX_SYM_DISC_STEP, has_symmetries, identity_only, symmetry_transformations
 from keyloc.formats.bop_csv import BopEstimate, average_time_per_image, read_bop_csv
+from keyloc.pixels import MM_PER_M
 from keyloc.score import keypoint_error as ke
 from keyloc.score import pose_error as pe
 from keyloc.score import recall as rc
@@ -43,7 +44,6 @@ from keyloc.score import recall as rc
 if TYPE_CHECKING:
     from keyloc.formats.bop_reader import Dataset
 
-MM_PER_M = 1000.0
 # The vertices' extent may differ a little from models_info's diameter (models_eval is resampled: 0.1 % on
 # LM-O); a unit mistake is a factor of 10 or more.
 DIAMETER_REL_TOLERANCE = 0.05
