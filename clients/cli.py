@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import sys
 
 from protocol import keyloc_version
@@ -25,11 +24,22 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMANDS:
-        module = f"clients.cmd_{name}"
-        if importlib.util.find_spec(module) is None:
-            continue
-        importlib.import_module(module).add_parser(sub)
+        load_command(name).add_parser(sub)
     return p
+
+
+def load_command(name: str):
+    """The module of subcommand `name` (clients/cmd_<name>.py). COMMANDS is the registry: a module that is
+    missing, fails to import or lacks add_parser is a broken install, so this raises ImportError naming the
+    module rather than leaving the command out of the CLI unnoticed."""
+    module = f"clients.cmd_{name}"
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as e:
+        raise ImportError(f"keyloc: subcommand {name!r}: cannot import {module}: {e}", name=module) from e
+    if not callable(getattr(mod, "add_parser", None)):
+        raise ImportError(f"keyloc: subcommand {name!r}: {module} has no add_parser(subparsers)", name=module)
+    return mod
 
 
 def main(argv: list[str] | None = None) -> int:

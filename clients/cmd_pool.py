@@ -16,6 +16,7 @@ import queue
 import sys
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 SHARDS_PER_CALL = 2
@@ -63,12 +64,9 @@ def render_pool(
     """Render (or resume, or extend) the pool through scene services; returns a summary dict."""
     from clients.services import start
     from keyloc.control.generate import load_keypoints_file
-    from keyloc.control.pool import PoolSpec, pending_shards
+    from keyloc.control.pool import pending_shards
     from keyloc.control.randomize import RandomizationConfig, for_mesh
-    from keyloc.formats.pool import PoolError, read_manifest
     from keyloc.mesh import load_mesh
-    from protocol.client import Client
-    from protocol.errors import RemoteError, ServiceTimeout
 
     if n < 1:
         raise PoolRenderError("-n must be >= 1")
@@ -76,6 +74,54 @@ def render_pool(
     kp_json, _ = load_keypoints_file(keypoints, lm)
     cfg = for_mesh(config or RandomizationConfig(), lm.mesh)
     out_p = Path(out).resolve()
+    n = _pool_size(out_p, out, n, lm, kp_json, cfg, seed)
+    pending = pending_shards(out_p, n)
+    args_base = {
+        "keypoints": kp_json,
+        "config": cfg.to_json(),
+        "seed": int(seed),
+        "out": str(out_p),
+        "n_views": int(n),
+    }
+    started = []
+    t0 = time.monotonic()
+    try:
+        eps = list(scene or [])
+        if not eps:
+            for _ in range(max(1, workers)):
+                s = start("scene_server")
+                started.append(s)
+                eps.append(s.endpoint)
+        shared = _render_shards(eps, pending, mesh, lm.units_chosen, args_base, progress)
+    finally:
+        for s in started:
+            s.stop()
+    left = pending_shards(out_p, n)
+    if left:
+        raise PoolRenderError(
+            f"{len(left)} shard(s) not rendered: "
+            f"{'; '.join(shared.errors) or 'no scene service finished them'}; rerun the command to resume"
+        )
+    elapsed = time.monotonic() - t0
+    done_views = shared.done_views
+    return {
+        "out": str(out_p),
+        "n_views": n,
+        "rendered": done_views,
+        "resumed_from": n - done_views,
+        "seconds": elapsed,
+        "views_per_s": done_views / elapsed if elapsed > 0 and done_views else 0.0,
+        "services": len(started) or len(scene or []),
+    }
+
+
+def _pool_size(out_p: Path, out: str, n: int, lm, kp_json: dict, cfg, seed: int) -> int:
+    """The number of views to render into out_p: n, or the pool already there if it is larger. A pool there
+    must be this one (same mesh, keypoints, randomization and seed); raises PoolRenderError for another pool,
+    a file, or a non-empty folder without a pool."""
+    from keyloc.control.pool import PoolSpec
+    from keyloc.formats.pool import PoolError, read_manifest
+
     if out_p.exists() and not out_p.is_dir():
         raise PoolRenderError(f"--out {out}: exists and is not a folder")
     if (out_p / "manifest.json").exists():
@@ -89,100 +135,86 @@ def render_pool(
             raise PoolRenderError(
                 f"{out} holds another pool (differs in: {', '.join(diff)}); choose another --out or delete it"
             )
-        n = max(n, int(old.get("n_views", 0)))
-    elif out_p.is_dir() and any(out_p.iterdir()):
+        return max(n, int(old.get("n_views", 0)))
+    if out_p.is_dir() and any(out_p.iterdir()):
         raise PoolRenderError(
             f"--out {out}: the folder is not empty and holds no pool; choose an empty or new one"
         )
-    pending = pending_shards(out_p, n)
-    args_base = {
-        "keypoints": kp_json,
-        "config": cfg.to_json(),
-        "seed": int(seed),
-        "out": str(out_p),
-        "n_views": int(n),
-    }
-    started = []
-    t0 = time.monotonic()
-    done_views = 0
-    errors: list[str] = []
+    return n
+
+
+@dataclass
+class _Shards:
+    """The shard queue the serving threads share, and what they report back (under lock)."""
+
+    work: queue.Queue  # lists of at most SHARDS_PER_CALL shard indices
+    bar: object | None  # tqdm progress bar (shards), or None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    done_views: int = 0
+    errors: list[str] = field(default_factory=list)
+
+
+def _render_shards(
+    eps: list[str], pending: list, mesh: str, units: str, args_base: dict, progress: bool
+) -> _Shards:
+    """Render the pending shards on the scene services at eps, one thread each, SHARDS_PER_CALL shards a
+    call; a service that stops answering hands its shards back to the others."""
+    work: queue.Queue = queue.Queue()
+    for i in range(0, len(pending), SHARDS_PER_CALL):
+        work.put(pending[i : i + SHARDS_PER_CALL])
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(pending), unit="shard", desc="pool", file=sys.stderr, dynamic_ncols=True)
+    shared = _Shards(work, bar)
+    threads = [
+        threading.Thread(target=_serve, args=(ep, shared, mesh, units, args_base), daemon=True) for ep in eps
+    ]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    if bar is not None:
+        bar.close()
+    return shared
+
+
+def _serve(ep: str, shared: _Shards, mesh: str, units: str, args_base: dict) -> None:
+    """One thread: load the mesh on the scene service at ep, then render shards from the queue until it is
+    empty or the service stops answering."""
+    from protocol.client import Client
+    from protocol.errors import RemoteError, ServiceTimeout
+
+    c = Client(ep, name="keyloc-pool")
     try:
-        eps = list(scene or [])
-        if not eps:
-            for _ in range(max(1, workers)):
-                s = start("scene_server")
-                started.append(s)
-                eps.append(s.endpoint)
-        work: queue.Queue = queue.Queue()
-        for i in range(0, len(pending), SHARDS_PER_CALL):
-            work.put(pending[i : i + SHARDS_PER_CALL])
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=len(pending), unit="shard", desc="pool", file=sys.stderr, dynamic_ncols=True)
-        lock = threading.Lock()
-
-        def serve(ep: str) -> None:
-            nonlocal done_views
-            c = Client(ep, name="keyloc-pool")
+        res, _ = c.call("load_mesh", {"path": str(Path(mesh).resolve()), "units": units}, timeout_s=120)
+        while True:
             try:
-                res, _ = c.call(
-                    "load_mesh", {"path": str(Path(mesh).resolve()), "units": lm.units_chosen}, timeout_s=120
+                shards = shared.work.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                r, _ = c.call(
+                    "render_pool",
+                    {**args_base, "mesh_id": res["mesh_id"], "shards": shards},
+                    timeout_s=600,
+                    wait_busy_s=600,
                 )
-                while True:
-                    try:
-                        shards = work.get_nowait()
-                    except queue.Empty:
-                        return
-                    try:
-                        r, _ = c.call(
-                            "render_pool",
-                            {**args_base, "mesh_id": res["mesh_id"], "shards": shards},
-                            timeout_s=600,
-                            wait_busy_s=600,
-                        )
-                    except ServiceTimeout as e:
-                        work.put(shards)  # another service takes them
-                        with lock:
-                            errors.append(f"the scene service at {ep} stopped answering ({e})")
-                        return
-                    with lock:
-                        done_views += r["views"]
-                        if bar is not None:
-                            bar.update(len(shards))
-            except RemoteError as e:
-                with lock:
-                    errors.append(f"{ep}: {e}")
-            finally:
-                c.close()
-
-        threads = [threading.Thread(target=serve, args=(ep,), daemon=True) for ep in eps]
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join()
-        if bar is not None:
-            bar.close()
+            except ServiceTimeout as e:
+                shared.work.put(shards)  # another service takes them
+                with shared.lock:
+                    shared.errors.append(f"the scene service at {ep} stopped answering ({e})")
+                return
+            with shared.lock:
+                shared.done_views += r["views"]
+                if shared.bar is not None:
+                    shared.bar.update(len(shards))
+    except RemoteError as e:
+        with shared.lock:
+            shared.errors.append(f"{ep}: {e}")
     finally:
-        for s in started:
-            s.stop()
-    left = pending_shards(out_p, n)
-    if left:
-        raise PoolRenderError(
-            f"{len(left)} shard(s) not rendered: {'; '.join(errors) or 'no scene service finished them'}; "
-            "rerun the command to resume"
-        )
-    elapsed = time.monotonic() - t0
-    return {
-        "out": str(out_p),
-        "n_views": n,
-        "rendered": done_views,
-        "resumed_from": n - done_views,
-        "seconds": elapsed,
-        "views_per_s": done_views / elapsed if elapsed > 0 and done_views else 0.0,
-        "services": len(started) or len(scene or []),
-    }
+        c.close()
 
 
 def run(args) -> int:

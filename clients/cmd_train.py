@@ -109,13 +109,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    if out.exists() and not (args.resume or args.overwrite):
-        raise TrainError(
-            f"{out} exists: pass --resume to continue that run or --overwrite to replace it with a new one"
-        )
-    if out.is_dir():
-        raise TrainError(f"--out {out} is a folder; give the checkpoint file to write")
+    out = _checked_out(args)
     from protocol.threads import configure_threads
 
     configure_threads(use_torch=False)  # KEYLOC_THREADS, before torch is imported (--threads overrides)
@@ -126,57 +120,19 @@ def _run(args: argparse.Namespace) -> int:
         from .train_pool import run_pool
 
         return run_pool(args)
-    import numpy as np
     import torch
 
     from nn_server import distributed as D
     from nn_server.dataset import DatasetSamples, index_dataset
-    from nn_server.heatmaps import HeatmapSpec
-    from nn_server.trainer import InputConfig, TrainConfig, Trainer, TrainLog
+    from nn_server.trainer import TrainLog
 
     if args.threads:
         torch.set_num_threads(args.threads)
     refs, kset, obj_id = index_dataset(args.dataset, args.split, args.obj_id, args.keypoints)
     info = D.init_distributed()
-    # validation split: a fixed, seed-determined subset, the same on every rank and after a resume
-    order = np.random.default_rng(12345 + args.seed).permutation(len(refs))
-    n_val = int(round(args.val_fraction * len(refs))) if len(refs) >= 10 else 0
-    val_refs = [refs[i] for i in sorted(order[:n_val])]
-    train_refs = [refs[i] for i in sorted(order[n_val:])]
+    train_refs, val_refs = _split_validation(refs, args.val_fraction, args.seed)
     train_set, val_set = DatasetSamples(train_refs), DatasetSamples(val_refs)
-
-    if args.resume and out.exists():
-        trainer = Trainer.from_checkpoint(out)
-        resumed_from = trainer.step_count
-    else:
-        h, w = (int(v) for v in args.input.lower().split("x"))
-        mc = {"name": args.model, "num_keypoints": len(train_refs[0].uv), **json.loads(args.model_config)}
-        tc = {
-            "batch_size": args.batch,
-            "lr": args.lr,
-            "seed": args.seed,
-            "augment": not args.no_augment,
-            "deterministic": args.deterministic,
-            "bf16": args.bf16,
-            **json.loads(args.train_config),
-        }
-        if args.steps:
-            tc.setdefault("total_steps", args.steps)
-        inp = InputConfig(h, w, args.mode, args.crop_pad, args.normalize)
-        spec = None
-        if args.sigma_px:
-            from nn_server.nets.common import build_model
-
-            spec = HeatmapSpec(build_model(mc).stride, args.sigma_px)
-        trainer = Trainer(
-            mc,
-            inp,
-            spec,
-            TrainConfig.from_dict(tc),
-            kset.sha256 if kset else "",
-            kset.names if kset else None,
-        )
-        resumed_from = None
+    trainer, resumed_from = _make_trainer(args, out, train_refs, kset)
     D.wrap_ddp(trainer, info)
     bs = trainer.train_cfg.batch_size
     sharder = D.StepSharder(len(train_set), bs, info, seed=trainer.train_cfg.seed)
@@ -190,6 +146,83 @@ def _run(args: argparse.Namespace) -> int:
             f"device {trainer.device}, bf16 {trainer.bf16}, world {info.world_size}, from step {trainer.step_count}",
             flush=True,
         )
+    _train_steps(args, trainer, sharder, train_set, val_set, log, info, out, target, deadline)
+    if info.is_main:
+        _finish(args, trainer, val_set, log, out)
+    D.cleanup(info)
+    return 0
+
+
+def _checked_out(args: argparse.Namespace) -> Path:
+    """--out, refused (TrainError) when it exists without --resume or --overwrite, or is a folder."""
+    out = Path(args.out)
+    if out.exists() and not (args.resume or args.overwrite):
+        raise TrainError(
+            f"{out} exists: pass --resume to continue that run or --overwrite to replace it with a new one"
+        )
+    if out.is_dir():
+        raise TrainError(f"--out {out} is a folder; give the checkpoint file to write")
+    return out
+
+
+def _split_validation(refs: list, val_fraction: float, seed: int) -> tuple[list, list]:
+    """(train, validation) refs. The validation split is a fixed, seed-determined subset, the same on every
+    rank and after a resume; none for fewer than 10 frames."""
+    import numpy as np
+
+    order = np.random.default_rng(12345 + seed).permutation(len(refs))
+    n_val = int(round(val_fraction * len(refs))) if len(refs) >= 10 else 0
+    val_refs = [refs[i] for i in sorted(order[:n_val])]
+    train_refs = [refs[i] for i in sorted(order[n_val:])]
+    return train_refs, val_refs
+
+
+def _make_trainer(args: argparse.Namespace, out: Path, train_refs: list, kset):
+    """The Trainer: the checkpoint at out with --resume (returns its step as resumed_from), else a new one
+    from the command's model, input and train settings (resumed_from None)."""
+    from nn_server.heatmaps import HeatmapSpec
+    from nn_server.trainer import InputConfig, TrainConfig, Trainer
+
+    if args.resume and out.exists():
+        trainer = Trainer.from_checkpoint(out)
+        return trainer, trainer.step_count
+    h, w = (int(v) for v in args.input.lower().split("x"))
+    mc = {"name": args.model, "num_keypoints": len(train_refs[0].uv), **json.loads(args.model_config)}
+    tc = {
+        "batch_size": args.batch,
+        "lr": args.lr,
+        "seed": args.seed,
+        "augment": not args.no_augment,
+        "deterministic": args.deterministic,
+        "bf16": args.bf16,
+        **json.loads(args.train_config),
+    }
+    if args.steps:
+        tc.setdefault("total_steps", args.steps)
+    inp = InputConfig(h, w, args.mode, args.crop_pad, args.normalize)
+    spec = None
+    if args.sigma_px:
+        from nn_server.nets.common import build_model
+
+        spec = HeatmapSpec(build_model(mc).stride, args.sigma_px)
+    trainer = Trainer(
+        mc,
+        inp,
+        spec,
+        TrainConfig.from_dict(tc),
+        kset.sha256 if kset else "",
+        kset.names if kset else None,
+    )
+    return trainer, None
+
+
+def _train_steps(
+    args: argparse.Namespace, trainer, sharder, train_set, val_set, log, info, out: Path, target, deadline
+) -> None:
+    """Train until step `target` or the monotonic `deadline`: one log row a step, validation every
+    --val-every steps and a checkpoint every --ckpt-every (on the main rank)."""
+    from nn_server import distributed as D
+
     t0 = time.perf_counter()
     while True:
         if target is not None and trainer.step_count >= target:
@@ -215,22 +248,23 @@ def _run(args: argparse.Namespace) -> int:
             log.write(row)
         if info.is_main and args.ckpt_every and step % args.ckpt_every == 0:
             trainer.save(out)
-    if info.is_main:
-        if val_set and args.calibrate_mc > 0:
-            # covariance calibration on the held-out split (nn_server/uncertainty/calibration.py): one scale per
-            # method so that coverage at s = 1 is the ideal 2-D 0.393; predict applies it by default
-            from nn_server.uncertainty.calibration import calibrate_trainer
 
-            cal = calibrate_trainer(trainer, list(val_set), t=args.calibrate_mc)
-            print(
-                f"calibrated covariances on {len(val_set)} held-out frames: {cal.to_dict()['scales']}",
-                flush=True,
-            )
-        trainer.save(out)
-        png = log.plot(out.with_suffix(".png"))
-        print(f"wrote {out} (step {trainer.step_count}), {log.path}, {png}")
-    D.cleanup(info)
-    return 0
+
+def _finish(args: argparse.Namespace, trainer, val_set, log, out: Path) -> None:
+    """The main rank's end of a run: calibrate the covariances, save the checkpoint, plot the log."""
+    if val_set and args.calibrate_mc > 0:
+        # covariance calibration on the held-out split (nn_server/uncertainty/calibration.py): one scale per
+        # method so that coverage at s = 1 is the ideal 2-D 0.393; predict applies it by default
+        from nn_server.uncertainty.calibration import calibrate_trainer
+
+        cal = calibrate_trainer(trainer, list(val_set), t=args.calibrate_mc)
+        print(
+            f"calibrated covariances on {len(val_set)} held-out frames: {cal.to_dict()['scales']}",
+            flush=True,
+        )
+    trainer.save(out)
+    png = log.plot(out.with_suffix(".png"))
+    print(f"wrote {out} (step {trainer.step_count}), {log.path}, {png}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,6 +24,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -219,7 +220,6 @@ def _make_model(nn, opts: StreamOptions, out: Path, lm, kp_json: dict) -> bool:
 
 def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dict, cfg) -> dict:
     from protocol.client import Client
-    from protocol.errors import RemoteError, ServiceTimeout
 
     out = Path(opts.out)
     loss_png = Path(opts.loss_png) if opts.loss_png else out.with_suffix(".loss.png")
@@ -239,6 +239,52 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
             sys.stderr.write("\r" + msg.ljust(100) + "\n")
             sys.stderr.flush()
 
+    resumed = _start_stream(nn, nn_ep, opts, out, lm, kp_json, cfg)
+    feed_ep = opts.nn_for_scene or nn_ep
+    feeders = {
+        ep: {"client": Client(ep, name="keyloc-stream"), "alive": False, "ever": False} for ep in scene_eps
+    }
+    for ep in scene_eps:
+        if not _feed(feeders, ep, feed_ep, say):
+            say(f"keyloc stream: the scene service at {ep} does not answer; going on without it")
+    if not any(f["alive"] for f in feeders.values()):
+        _close_all(nn, feeders)
+        raise StreamError(
+            f"none of the scene services {scene_eps} answers; start one (python -m scene_server)"
+        )
+
+    t0 = time.monotonic()
+    watch = _Watch(opts, nn, nn_ep, out, feeders, feed_ep, say, history, t0=t0, nn_ok_at=t0)
+    failure = _watch(watch)
+    elapsed = time.monotonic() - t0
+    _stop_feeders(feeders)
+    if failure:
+        _close_all(nn, feeders)
+        raise StreamError(failure)
+    status, res = _final_save(nn, nn_ep, out, feeders)
+    _close_all(nn, feeders)
+    stream_st = (status or {}).get("stream") or {}
+    summary.update(
+        frames_sent=int(stream_st.get("received", 0)),
+        seconds=elapsed,
+        resumed=resumed,
+        frames_per_s=stream_st.get("received", 0) / elapsed if elapsed > 0 else 0.0,
+        workers=stream_st.get("workers", {}),
+        reassigned=stream_st.get("reassigned", 0),
+        events=events,
+        status=status,
+        saved=res,
+        history=history,
+    )
+    plot_loss(history, loss_png)
+    return summary
+
+
+def _start_stream(nn, nn_ep: str, opts: StreamOptions, out: Path, lm, kp_json: dict, cfg) -> bool:
+    """Make the model on the NN service and open the stream (train_start); True when it resumed from out.
+    Closes nn and raises StreamError when the service refuses."""
+    from protocol.errors import RemoteError, ServiceTimeout
+
     try:
         resumed = _make_model(nn, opts, out, lm, kp_json)
         start_args: dict = {
@@ -257,140 +303,186 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
     except (RemoteError, ServiceTimeout) as e:
         nn.close()
         raise StreamError(f"the NN service at {nn_ep} could not start the stream: {e}") from None
+    return resumed
 
-    feed_ep = opts.nn_for_scene or nn_ep
-    feeders = {
-        ep: {"client": Client(ep, name="keyloc-stream"), "alive": False, "ever": False} for ep in scene_eps
-    }
 
-    def feed(ep: str) -> bool:
-        f = feeders[ep]
-        try:
-            f["client"].call("feed", {"action": "start", "nn": feed_ep, "name": ep}, timeout_s=3.0, retries=1)
-        except (ServiceTimeout, RemoteError):
-            return False
-        if f["ever"] and not f["alive"]:
-            say(f"keyloc stream: the scene service at {ep} answers again and rejoins the stream")
-        f["alive"] = f["ever"] = True
-        return True
+def _feed(feeders: dict, ep: str, feed_ep: str, say: Callable[[str], None]) -> bool:
+    """Tell the scene service at ep to feed the NN service at feed_ep; False when it does not answer. A
+    service that had fed before and was lost is reported as rejoining."""
+    from protocol.errors import RemoteError, ServiceTimeout
 
-    for ep in scene_eps:
-        if not feed(ep):
-            say(f"keyloc stream: the scene service at {ep} does not answer; going on without it")
-    if not any(f["alive"] for f in feeders.values()):
-        _close_all(nn, feeders)
-        raise StreamError(
-            f"none of the scene services {scene_eps} answers; start one (python -m scene_server)"
-        )
+    f = feeders[ep]
+    try:
+        f["client"].call("feed", {"action": "start", "nn": feed_ep, "name": ep}, timeout_s=3.0, retries=1)
+    except (ServiceTimeout, RemoteError):
+        return False
+    if f["ever"] and not f["alive"]:
+        say(f"keyloc stream: the scene service at {ep} answers again and rejoins the stream")
+    f["alive"] = f["ever"] = True
+    return True
 
-    t0 = time.monotonic()
-    deadline = t0 + opts.minutes * 60.0 if opts.minutes is not None else None
-    last_status = last_save = last_print = last_ping = nn_ok_at = t0
-    status: dict | None = None
-    failure: str | None = None
-    saved_step = None
 
-    def silence_left_s() -> float:
-        """What is left of the NN service's silence budget (dead_after_s since its last answer)."""
-        return opts.dead_after_s - (time.monotonic() - nn_ok_at)
+@dataclass
+class _Watch:
+    """What the watch loop of a running stream reads and updates."""
 
-    def dead(silent_s: float) -> str:
-        saved = f"last saved at step {saved_step}" if saved_step is not None else "not saved in this run"
-        return (
-            f"the NN service at {nn_ep} has not answered for {silent_s:.0f} s: it died or hangs. Restart it and "
-            f"rerun the same command: training resumes from {out} ({saved})."
-        )
+    opts: StreamOptions
+    nn: object  # protocol.client.Client of the NN service
+    nn_ep: str
+    out: Path
+    feeders: dict  # endpoint -> {"client", "alive", "ever"}
+    feed_ep: str  # the NN endpoint as the scene services reach it
+    say: Callable[[str], None]
+    history: list  # (step, loss) from every status poll
+    t0: float
+    nn_ok_at: float  # monotonic time of the NN service's last answer
+    status: dict | None = None  # the last train_status
+    saved_step: int | None = None
 
+
+def _watch(w: _Watch) -> str | None:
+    """Poll the stream until it ends: the frames are in, the time is up (kind "frame"), the NN service says
+    it finished, or something failed. Returns the failure message, or None when the stream ended well."""
+    opts = w.opts
+    deadline = w.t0 + opts.minutes * 60.0 if opts.minutes is not None else None
+    last_status = last_save = last_print = last_ping = w.t0
     try:
         while True:
             time.sleep(0.1)
             now = time.monotonic()
             if now - last_status >= opts.status_every_s:
                 last_status = now
-                try:
-                    # as for the save below: no poll waits past the silence budget
-                    left_s = max(0.5, min(2.0, silence_left_s()))
-                    status, _ = nn.call("train_status", {}, timeout_s=left_s, retries=1)
-                    nn_ok_at = time.monotonic()
-                except ServiceTimeout:
-                    if time.monotonic() - nn_ok_at > opts.dead_after_s:
-                        failure = dead(time.monotonic() - nn_ok_at)
-                        break
-                if status is not None:
-                    if isinstance(status.get("loss"), int | float):
-                        history.append((int(status.get("step", 0)), float(status["loss"])))
-                    if status.get("error"):
-                        failure = f"the NN service's training failed: {status['error']}"
-                        break
-                    stream_st = status.get("stream") or {}
-                    if opts.frames is not None and stream_st.get("received", 0) >= opts.frames:
-                        break
-                    if not stream_st.get("workers") and now - t0 > NO_FEEDER_S:
-                        failure = (
-                            f"no scene service has asked the NN service at {nn_ep} for work in {NO_FEEDER_S:.0f} s: "
-                            "start one (python -m scene_server with KEYLOC_FEED, or --scene / --workers)"
-                        )
-                        break
-                    if status.get("finished"):
-                        break
+                stop, failure = _poll_status(w, now)
+                if stop:
+                    return failure
             if now - last_ping >= 1.0:
                 last_ping = now
-                for ep, f in feeders.items():
-                    ok = True
-                    try:
-                        st, _ = f["client"].call("feed", {"action": "status"}, timeout_s=1.0, retries=1)
-                        ok = bool(st.get("feeding"))
-                    except (ServiceTimeout, RemoteError):
-                        ok = False
-                    if f["alive"] and not ok:
-                        f["alive"] = False
-                        n_alive = sum(1 for g in feeders.values() if g["alive"])
-                        say(
-                            f"keyloc stream: the scene service at {ep} stopped answering; the stream goes on with "
-                            f"{n_alive} other(s), which take over its unsent frames"
-                        )
-                    elif not f["alive"]:
-                        feed(ep)
+                _ping_feeders(w)
             if deadline is not None and now >= deadline and opts.kind == "frame":
-                break
+                return None
             if now - last_save >= opts.save_every_s:
                 last_save = now
-                try:
-                    # a checkpoint of the two-stage model takes well under a second; a silent service is dead.
-                    # The save waits only for what is left of the silence budget, so a service that died just
-                    # before it is reported dead_after_s after its last answer, not dead_after_s after the save
-                    left_s = max(1.0, silence_left_s())
-                    res, _ = nn.call(
-                        "save",
-                        {"path": str(out.resolve())},
-                        wait_busy_s=30.0,
-                        timeout_s=left_s,
-                        retries=1,
-                    )
-                    saved_step = res.get("step")
-                    nn_ok_at = time.monotonic()
-                except ServiceTimeout:
-                    failure = dead(time.monotonic() - nn_ok_at)
-                    break
-                except RemoteError as e:
-                    failure = f"the NN service at {nn_ep} could not save {out}: {e}"
-                    break
+                failure = _save_during_stream(w)
+                if failure:
+                    return failure
             if opts.progress and now - last_print >= 0.5:
                 last_print = now
-                sys.stderr.write("\r" + _fmt_status(status, now - t0, feeders).ljust(100))
+                sys.stderr.write("\r" + _fmt_status(w.status, now - w.t0, w.feeders).ljust(100))
                 sys.stderr.flush()
     finally:
         if opts.progress:
             sys.stderr.write("\n")
-    elapsed = time.monotonic() - t0
+
+
+def _silence_left_s(w: _Watch) -> float:
+    """What is left of the NN service's silence budget (dead_after_s since its last answer)."""
+    return w.opts.dead_after_s - (time.monotonic() - w.nn_ok_at)
+
+
+def _dead_message(w: _Watch, silent_s: float) -> str:
+    saved = f"last saved at step {w.saved_step}" if w.saved_step is not None else "not saved in this run"
+    return (
+        f"the NN service at {w.nn_ep} has not answered for {silent_s:.0f} s: it died or hangs. "
+        f"Restart it and rerun the same command: training resumes from {w.out} ({saved})."
+    )
+
+
+def _poll_status(w: _Watch, now: float) -> tuple[bool, str | None]:
+    """One train_status poll: records the loss and says whether the stream stops (True) and why (a failure
+    message, or None when it is done). A poll that times out keeps the last status."""
+    from protocol.errors import ServiceTimeout
+
+    opts = w.opts
+    try:
+        # as for the save below: no poll waits past the silence budget
+        left_s = max(0.5, min(2.0, _silence_left_s(w)))
+        w.status, _ = w.nn.call("train_status", {}, timeout_s=left_s, retries=1)
+        w.nn_ok_at = time.monotonic()
+    except ServiceTimeout:
+        if time.monotonic() - w.nn_ok_at > opts.dead_after_s:
+            return True, _dead_message(w, time.monotonic() - w.nn_ok_at)
+    status = w.status
+    if status is None:
+        return False, None
+    if isinstance(status.get("loss"), int | float):
+        w.history.append((int(status.get("step", 0)), float(status["loss"])))
+    if status.get("error"):
+        return True, f"the NN service's training failed: {status['error']}"
+    stream_st = status.get("stream") or {}
+    if opts.frames is not None and stream_st.get("received", 0) >= opts.frames:
+        return True, None
+    if not stream_st.get("workers") and now - w.t0 > NO_FEEDER_S:
+        return True, (
+            f"no scene service has asked the NN service at {w.nn_ep} for work in {NO_FEEDER_S:.0f} s: "
+            "start one (python -m scene_server with KEYLOC_FEED, or --scene / --workers)"
+        )
+    if status.get("finished"):
+        return True, None
+    return False, None
+
+
+def _ping_feeders(w: _Watch) -> None:
+    """Ask every scene service whether it feeds: report the ones lost, tell the lost ones to feed again."""
+    from protocol.errors import RemoteError, ServiceTimeout
+
+    for ep, f in w.feeders.items():
+        ok = True
+        try:
+            st, _ = f["client"].call("feed", {"action": "status"}, timeout_s=1.0, retries=1)
+            ok = bool(st.get("feeding"))
+        except (ServiceTimeout, RemoteError):
+            ok = False
+        if f["alive"] and not ok:
+            f["alive"] = False
+            n_alive = sum(1 for g in w.feeders.values() if g["alive"])
+            w.say(
+                f"keyloc stream: the scene service at {ep} stopped answering; the stream goes on with "
+                f"{n_alive} other(s), which take over its unsent frames"
+            )
+        elif not f["alive"]:
+            _feed(w.feeders, ep, w.feed_ep, w.say)
+
+
+def _save_during_stream(w: _Watch) -> str | None:
+    """The periodic checkpoint; returns the failure message when the NN service is dead or cannot save."""
+    from protocol.errors import RemoteError, ServiceTimeout
+
+    try:
+        # a checkpoint of the two-stage model takes well under a second; a silent service is dead.
+        # The save waits only for what is left of the silence budget, so a service that died just
+        # before it is reported dead_after_s after its last answer, not dead_after_s after the save
+        left_s = max(1.0, _silence_left_s(w))
+        res, _ = w.nn.call(
+            "save",
+            {"path": str(w.out.resolve())},
+            wait_busy_s=30.0,
+            timeout_s=left_s,
+            retries=1,
+        )
+        w.saved_step = res.get("step")
+        w.nn_ok_at = time.monotonic()
+    except ServiceTimeout:
+        return _dead_message(w, time.monotonic() - w.nn_ok_at)
+    except RemoteError as e:
+        return f"the NN service at {w.nn_ep} could not save {w.out}: {e}"
+    return None
+
+
+def _stop_feeders(feeders: dict) -> None:
+    from protocol.errors import RemoteError, ServiceTimeout
+
     for f in feeders.values():
         try:
             f["client"].call("feed", {"action": "stop"}, timeout_s=2.0, retries=1)
         except (ServiceTimeout, RemoteError):
             pass
-    if failure:
-        _close_all(nn, feeders)
-        raise StreamError(failure)
+
+
+def _final_save(nn, nn_ep: str, out: Path, feeders: dict) -> tuple[dict | None, dict]:
+    """Stop training, read the last status and save the checkpoint; returns (status, save result). Closes
+    every client and raises StreamError when the NN service cannot."""
+    from protocol.errors import RemoteError, ServiceTimeout
+
     try:
         nn.call("train_stop", {}, timeout_s=30.0)
         status, _ = nn.call("train_status", {}, timeout_s=5.0)
@@ -398,22 +490,7 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
     except (ServiceTimeout, RemoteError) as e:
         _close_all(nn, feeders)
         raise StreamError(f"the NN service at {nn_ep} could not save the checkpoint: {e}") from e
-    _close_all(nn, feeders)
-    stream_st = (status or {}).get("stream") or {}
-    summary.update(
-        frames_sent=int(stream_st.get("received", 0)),
-        seconds=elapsed,
-        resumed=resumed,
-        frames_per_s=stream_st.get("received", 0) / elapsed if elapsed > 0 else 0.0,
-        workers=stream_st.get("workers", {}),
-        reassigned=stream_st.get("reassigned", 0),
-        events=events,
-        status=status,
-        saved=res,
-        history=history,
-    )
-    plot_loss(history, loss_png)
-    return summary
+    return status, res
 
 
 def _close_all(nn, feeders: dict) -> None:

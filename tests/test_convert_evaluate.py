@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from clients.evaluate_report import write_outputs
 from keyloc.convert.pnp import solve_pnp
 from keyloc.convert.refine import so3_exp
 from keyloc.convert.symmetry import identity_only
@@ -20,7 +21,6 @@ from keyloc.score.evaluate import (
     TargetRecord,
     aggregate,
     bop_estimates,
-    write_outputs,
 )
 from keyloc.score.recall import BopScene, GtInstance, Model, average_recall
 

@@ -387,8 +387,9 @@ def test_evaluate_estimates_csv_round_trips_through_keyloc_score(lmo, tmp_path):
     poses: bop_toolkit's rules read estimates.csv as it is, and `keyloc score` reads it unchanged and gives
     the AR, the ADD(-S) recall and the per-target ADD that evaluate reported."""
     from clients.cmd_evaluate import load_object
+    from clients.evaluate_report import write_outputs
     from keyloc.formats.bop_reader import Dataset
-    from keyloc.score.evaluate import Run, TargetRecord, aggregate, scenes_from_records, write_outputs
+    from keyloc.score.evaluate import Run, TargetRecord, aggregate, scenes_from_records
     from keyloc.score.recall import GtInstance
 
     dataset = Dataset(lmo["base"], "test")

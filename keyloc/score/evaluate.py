@@ -1,7 +1,8 @@
-"""Evaluation of Convert runs on a BOP dataset: per-target metrics, aggregates, report.md and plots.
+"""Evaluation of Convert runs on a BOP dataset: per-target metrics and aggregates, as plain JSON.
 
 Every number comes from the scoring library (pose_error, keypoint_error, recall); this module only selects the
-inputs, stacks frames and lays the results out. One *run* is one (model, covariance method, PnP spec); a
+inputs, stacks frames and lays the results out as a dict (metrics.json). Presentation is not here: report.md
+and the plots are clients/evaluate_report.py's. One *run* is one (model, covariance method, PnP spec); a
 report can hold several runs side by side (the thesis compared PnP methods, PK-ROKED networks and covariance
 methods).
 
@@ -24,16 +25,15 @@ curve over the score threshold, and, for images without the object (`Run.absent`
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from keyloc.convert import confidence as conf
 from keyloc.convert.refine import nees as pose_nees
-from keyloc.formats.bop_csv import BopEstimate, write_bop_csv
+from keyloc.formats.bop_csv import BopEstimate
+from keyloc.pixels import MM_PER_M
 from keyloc.score import keypoint_error as ke
 from keyloc.score import pose_error as pe
 from keyloc.score.recall import BopScene, GtInstance, Model, average_recall
@@ -111,9 +111,26 @@ def _f(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
+POSE_METRIC_KEYS = (
+    "add_m",
+    "adi_m",
+    "ad_m",
+    "re_deg",
+    "te_m",
+    "proj_px",
+    "mssd_m",
+    "mspd_px",
+    "acpd_m",
+    "mcpd_m",
+    "iou",
+    "rperr_px",
+    "add_kp_m",
+    "nees",
+)  # the per-target pose errors: None where PnP found no pose
+
+
 def target_metrics(rec: TargetRecord, obj: ObjectModel) -> dict:
     """Every per-target metric (metres, degrees, pixels) as plain JSON."""
-    m = obj.model
     out: dict = {
         "scene_id": rec.scene_id,
         "im_id": rec.im_id,
@@ -128,19 +145,31 @@ def target_metrics(rec: TargetRecord, obj: ObjectModel) -> dict:
         "notes": rec.pose.get("notes") or [],
     }
     inside = ke.in_frame(rec.uv_gt, rec.width, rec.height)
+    out.update(_keypoint_metrics(rec, inside))
+    out["found"] = bool(rec.found)
+    out["localizer_score"] = _f(rec.localizer_score)
+    out.update(_box_metrics(rec))
+    # every pose key is present (None) without a pose; metrics.json keeps this key order
+    for k in POSE_METRIC_KEYS:
+        out[k] = None
+    out["confidence"] = (
+        None
+        if rec.confidence is None
+        else {k: rec.confidence.get(k) for k in (*conf.STAT_KEYS, "score", "valid", "threshold", "reasons")}
+    )
+    if not rec.success:
+        return out
+    out.update(_pose_metrics(rec, obj, inside))
+    return {k: (_f(v) if isinstance(v, float | np.floating) else v) for k, v in out.items()}
+
+
+def _keypoint_metrics(rec: TargetRecord, inside: np.ndarray) -> dict:
+    """Per-keypoint pixel errors and squared Mahalanobis distances; their in-frame mean, PCK, OKS and the
+    mean score."""
+    out: dict = {}
     err = ke.pixel_errors(rec.uv_pred, rec.uv_gt)
     out["kp_err_px"] = [_f(e) for e in err]
-    # squared Mahalanobis distance of each keypoint's error under its predicted covariance (coverage by class)
-    d2 = [None] * len(err)
-    for j in range(len(err)):
-        e, c = rec.uv_pred[j] - rec.uv_gt[j], rec.cov_pred[j]
-        if np.all(np.isfinite(e)) and np.all(np.isfinite(c)):
-            det = c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0]
-            if det > 0 and c[0, 0] > 0:
-                d2[j] = _f(
-                    (c[1, 1] * e[0] ** 2 - (c[0, 1] + c[1, 0]) * e[0] * e[1] + c[0, 0] * e[1] ** 2) / det
-                )
-    out["kp_d2"] = d2
+    out["kp_d2"] = _mahalanobis_d2(rec, len(err))
     out["kp_err_mean_px"] = (
         _f(err[inside].mean()) if inside.any() and np.isfinite(err[inside]).all() else None
     )
@@ -156,9 +185,27 @@ def target_metrics(rec: TargetRecord, obj: ObjectModel) -> dict:
     out["pck_visible"] = _f(pck["pck_visible"])
     out["oks"] = _f(ke.oks(rec.uv_pred, rec.uv_gt, rec.px_count_all, inside))
     out["mean_score"] = _f(rec.score.mean())
-    out["found"] = bool(rec.found)
-    out["localizer_score"] = _f(rec.localizer_score)
-    out["box_iou"] = out["centre_inside"] = None
+    return out
+
+
+def _mahalanobis_d2(rec: TargetRecord, n: int) -> list:
+    """Squared Mahalanobis distance of each keypoint's error under its predicted covariance (coverage by
+    class); None where the error or covariance is not finite or the covariance is not positive definite."""
+    d2 = [None] * n
+    for j in range(n):
+        e, c = rec.uv_pred[j] - rec.uv_gt[j], rec.cov_pred[j]
+        if np.all(np.isfinite(e)) and np.all(np.isfinite(c)):
+            det = c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0]
+            if det > 0 and c[0, 0] > 0:
+                d2[j] = _f(
+                    (c[1, 1] * e[0] ** 2 - (c[0, 1] + c[1, 0]) * e[0] * e[1] + c[0, 0] * e[1] ** 2) / det
+                )
+    return d2
+
+
+def _box_metrics(rec: TargetRecord) -> dict:
+    """The localiser's crop box against the GT bbox_obj: IoU, and whether its centre lies inside it."""
+    out: dict = {"box_iou": None, "centre_inside": None}
     if rec.box_pred is not None and rec.bbox_obj[2] > 0:
         from keyloc.convert.crop import box_iou
 
@@ -168,31 +215,13 @@ def target_metrics(rec: TargetRecord, obj: ObjectModel) -> dict:
         out["box_iou"] = box_iou(b, gt)
         cu, cv = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
         out["centre_inside"] = bool(gt[0] <= cu <= gt[2] and gt[1] <= cv <= gt[3])
-    keys = (
-        "add_m",
-        "adi_m",
-        "ad_m",
-        "re_deg",
-        "te_m",
-        "proj_px",
-        "mssd_m",
-        "mspd_px",
-        "acpd_m",
-        "mcpd_m",
-        "iou",
-        "rperr_px",
-        "add_kp_m",
-        "nees",
-    )
-    for k in keys:
-        out[k] = None
-    out["confidence"] = (
-        None
-        if rec.confidence is None
-        else {k: rec.confidence.get(k) for k in (*conf.STAT_KEYS, "score", "valid", "threshold", "reasons")}
-    )
-    if not rec.success:
-        return out
+    return out
+
+
+def _pose_metrics(rec: TargetRecord, obj: ObjectModel, inside: np.ndarray) -> dict:
+    """The pose errors of POSE_METRIC_KEYS for a record with a pose (nees only where the pose has a cov6)."""
+    m = obj.model
+    out: dict = {}
     R, t = rec.Rt()
     Rg, tg = rec.R_gt, rec.t_gt
     out["add_m"] = pe.add(R, t, Rg, tg, m.pts)
@@ -217,7 +246,7 @@ def target_metrics(rec: TargetRecord, obj: ObjectModel) -> dict:
             out["nees"] = _f(pose_nees(R, t, Rg, tg, np.asarray(cov6, np.float64)))
         except np.linalg.LinAlgError:
             out["nees"] = None
-    return {k: (_f(v) if isinstance(v, float | np.floating) else v) for k, v in out.items()}
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- aggregates
@@ -293,26 +322,7 @@ def pose_aggregates(
 ) -> dict:
     n = len(records)
     succ = [m for m in per_target if m["success"]]
-    stats = {
-        k: _stats([m[k] for m in succ])
-        for k in (
-            "add_m",
-            "adi_m",
-            "ad_m",
-            "re_deg",
-            "te_m",
-            "proj_px",
-            "mssd_m",
-            "mspd_px",
-            "acpd_m",
-            "mcpd_m",
-            "iou",
-            "rperr_px",
-            "add_kp_m",
-            "nees",
-            "reproj_err_px",
-        )
-    }
+    stats = {k: _stats([m[k] for m in succ]) for k in (*POSE_METRIC_KEYS, "reproj_err_px")}
 
     def recall(pred) -> float:
         return sum(1 for m in per_target if m["success"] and pred(m)) / n if n else float("nan")
@@ -338,7 +348,7 @@ def pose_aggregates(
     pck_v = np.array([m["pck"] if m["pck"] is not None else np.nan for m in per_target], float)
     scores = np.array([m["mean_score"] if m["mean_score"] is not None else np.nan for m in per_target], float)
     add_curve = [
-        float(np.sum(np.isfinite(add_pts) & (add_pts <= th / 1000.0)) / n) if n else None
+        float(np.sum(np.isfinite(add_pts) & (add_pts <= th / MM_PER_M)) / n) if n else None
         for th in ADD_CURVE_MM
     ]
     ious_box = [m["box_iou"] for m in per_target if m.get("box_iou") is not None]
@@ -482,298 +492,7 @@ def scenes_from_records(records: list[TargetRecord], gt: dict[tuple[int, int], l
     return scenes
 
 
-# ---------------------------------------------------------------------------------------------- report
-
-
-def _fmt(v, scale: float = 1.0, digits: int = 2) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "–"
-    return f"{v * scale:.{digits}f}"
-
-
-def report_markdown(metrics: dict) -> str:
-    """report.md: dataset, the two thesis-style tables, DREAM's AUCs, BOP AR and PK-ROKED's plot data."""
-    runs = metrics["runs"]
-    lines = [
-        f"# keyloc evaluation: {metrics['dataset']} ({metrics['split']})",
-        "",
-        f"Targets: {metrics['n_targets']} (objects {metrics['obj_ids']}); keypoints: {metrics['keypoints']}; "
-        f"written by keyloc {metrics.get('keyloc_version', '?')}.",
-        "Units: mm, degrees, pixels. Means and medians are over the targets where PnP found a pose; recalls count "
-        "failures as misses.",
-        "",
-        "## Pose errors by run (layout of the thesis's Table 5.9)",
-        "",
-        "| run | PnP | success | ADD mean / med (mm) | ACPD (mm) | MCPD (mm) | RE mean / med (°) | "
-        "TE mean / med (mm) | IoU | RPErr (px) | reproj (px) | NEES (6 if cov6 is consistent) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for label, r in runs.items():
-        a, e = r["aggregate"], r["aggregate"]["errors"]
-        lines.append(
-            f"| {label} | {r['config'].get('pnp')} | {a['n_success']}/{a['n_targets']} | "
-            f"{_fmt(e['add_m']['mean'], 1e3)} / {_fmt(e['add_m']['median'], 1e3)} | "
-            f"{_fmt(e['acpd_m']['mean'], 1e3)} | {_fmt(e['mcpd_m']['mean'], 1e3)} | "
-            f"{_fmt(e['re_deg']['mean'])} / {_fmt(e['re_deg']['median'])} | "
-            f"{_fmt(e['te_m']['mean'], 1e3)} / {_fmt(e['te_m']['median'], 1e3)} | {_fmt(e['iou']['mean'], 1, 3)} | "
-            f"{_fmt(e['rperr_px']['mean'])} | {_fmt(e['reproj_err_px']['mean'])} | {_fmt(e['nees']['mean'])} |"
-        )
-    lines += [
-        "",
-        "## Keypoints and recall by run (layout of the thesis's Table 5.10)",
-        "",
-        "| run | RE (°) | TE (mm) | RPErr (px) | IoU | OKS | PCK in-frame | PCK visible | AP0.5 (OKS) | "
-        "ADD(-S) 0.1d | ADD 0.1d | ADI 0.1d | BOP AR |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for label, r in runs.items():
-        a, e, k, rc = (
-            r["aggregate"],
-            r["aggregate"]["errors"],
-            r["aggregate"]["keypoints"],
-            r["aggregate"]["recall"],
-        )
-        b = a["bop19"]
-        ar = b.get("ar", None)
-        ar_txt = _fmt(ar, 1, 3) if ar is not None else f"{_fmt(np.mean([b['ar_mssd'], b['ar_mspd']]), 1, 3)}*"
-        lines.append(
-            f"| {label} | {_fmt(e['re_deg']['mean'])} | {_fmt(e['te_m']['mean'], 1e3)} | "
-            f"{_fmt(e['rperr_px']['mean'])} | {_fmt(e['iou']['mean'], 1, 3)} | {_fmt(a['oks_mean'], 1, 3)} | "
-            f"{_fmt(k['pck_bbox005'], 1, 3)} | {_fmt(k['pck_bbox005_visible'], 1, 3)} | "
-            f"{_fmt(a['ap50']['oks'], 1, 3)} | {_fmt(rc['ad_0.1d'], 1, 3)} | {_fmt(rc['add_0.1d'], 1, 3)} | "
-            f"{_fmt(rc['adi_0.1d'], 1, 3)} | {ar_txt} |"
-        )
-    lines += [
-        "",
-        "PCK: thesis definition, correct within 0.05 × the bbox_obj diagonal, over in-frame GT keypoints (occluded "
-        "included, as DREAM) and over visible ones. AP0.5: keyloc's reading of the thesis (frames ranked by mean "
-        "keypoint score, true positive when OKS ≥ 0.5, COCO 101-point AP). BOP AR: mean of AR_VSD, AR_MSSD and "
-        "AR_MSPD; * = without VSD (no depth), mean of AR_MSSD and AR_MSPD only.",
-        "",
-        "## BOP'19, DREAM and other recalls",
-        "",
-        "| run | AR_MSSD | AR_MSPD | AR_VSD | DREAM PCK AUC | DREAM ADD AUC (keypoints) | "
-        "ADD AUC (model points) | proj 5 px | 5°5cm | 2°2cm | success |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for label, r in runs.items():
-        a, b, rc = r["aggregate"], r["aggregate"]["bop19"], r["aggregate"]["recall"]
-        lines.append(
-            f"| {label} | {_fmt(b['ar_mssd'], 1, 3)} | {_fmt(b['ar_mspd'], 1, 3)} | {_fmt(b.get('ar_vsd'), 1, 3)} | "
-            f"{_fmt(a['keypoints']['dream_pck_auc'], 1, 4)} | "
-            f"{_fmt(a['dream_add_auc_keypoints']['add_auc'], 1, 4)} | "
-            f"{_fmt(a['dream_add_auc_model_points']['add_auc'], 1, 4)} | {_fmt(rc['proj_5px'], 1, 3)} | "
-            f"{_fmt(rc['5deg_5cm'], 1, 3)} | {_fmt(rc['2deg_2cm'], 1, 3)} | {_fmt(a['success_rate'], 1, 3)} |"
-        )
-    first = next(iter(runs.values()))["aggregate"]["keypoints"]
-    lines += [
-        "",
-        "## PCK@c (PK-ROKED Fig. 3; pck_at_c.png)",
-        "",
-        "| c (px) | " + " | ".join(str(c) for c in first["pck_at_c"]["c_px"]) + " |",
-        "|---|" + "---|" * len(first["pck_at_c"]["c_px"]),
-    ]
-    for label, r in runs.items():
-        v = r["aggregate"]["keypoints"]["pck_at_c"]["pck"]
-        lines.append(f"| {label} | " + " | ".join(_fmt(x, 1, 3) for x in (v or [None] * 21)) + " |")
-    ps = first["precision_at_s"]
-    lines += [
-        "",
-        "## precision@s (PK-ROKED Fig. 4; precision_at_s.png)",
-        "",
-        "| s | " + " | ".join(f"{s:g}" for s in ps["s"]) + " |",
-        "|---|" + "---|" * len(ps["s"]),
-        "| ideal 1 − exp(−s²/2) | " + " | ".join(_fmt(x, 1, 3) for x in ps["ideal_chi2"]) + " |",
-        "| ideal erf(s/√2) | " + " | ".join(_fmt(x, 1, 3) for x in ps["ideal_erf"]) + " |",
-    ]
-    for label, r in runs.items():
-        p = r["aggregate"]["keypoints"]["precision_at_s"]
-        lines.append(
-            f"| {label} (radius s) | " + " | ".join(_fmt(x, 1, 3) for x in (p["chi2"] or [None] * 12)) + " |"
-        )
-        lines.append(
-            f"| {label} (erf radius) | " + " | ".join(_fmt(x, 1, 3) for x in (p["erf"] or [None] * 12)) + " |"
-        )
-    lines += _confidence_markdown(runs)
-    lines += [
-        "",
-        "precision@s: the fraction of in-frame GT keypoints whose prediction lies within Mahalanobis distance s of "
-        "it under the predicted covariance. For a calibrated 2-D Gaussian that is 1 − exp(−s²/2) (39.3 % at s = 1); "
-        "the 68/95/99.7 % figures are one-dimensional. The erf rows use the radius √(χ²₂⁻¹(erf(s/√2))), whose "
-        "ideal is erf(s/√2): the paper's figure drawn literally.",
-        "",
-        "Plots: pck_at_c.png, precision_at_s.png, add_accuracy.png, confidence_roc.png, contact_sheet.png. "
-        "Per-target values: "
-        "metrics.json. BOP results: estimates.csv.",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def _confidence_markdown(runs: dict) -> list[str]:
-    lines = [
-        "",
-        "## Pose confidence (confidence_roc.png)",
-        "",
-        "| run | fitted | threshold | correct kept | wrong flagged | correct / wrong / no pose | "
-        "wrong or no pose flagged | ROC AUC | wrong flagged at ≤ 5 % false alarm (τ set here) | absent flagged |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for label, r in runs.items():
-        c = r["aggregate"].get("confidence") or {}
-        if not c.get("available"):
-            continue
-        roc = c["roc"]
-        ab = c.get("absent")
-        lines.append(
-            f"| {label} | {'yes' if c['fitted'] else 'no (χ² test)'} | {_fmt(c['threshold'], 1, 3)} | "
-            f"{_fmt(c['correct_kept'], 1, 3)} | {_fmt(c['wrong_flagged'], 1, 3)} | "
-            f"{c['n_correct']} / {c['n_wrong']} / {c['n_no_pose']} | {_fmt(c['wrong_or_no_pose_flagged'], 1, 3)} | "
-            f"{_fmt(roc['auc'], 1, 3)} | {_fmt(roc['detection_at_5pct'], 1, 3)} | "
-            + ("–" if ab is None else f"{_fmt(ab['flagged'], 1, 3)} of {ab['n_images']}")
-            + " |"
-        )
-    lines += [
-        "",
-        "Correct: ADD(-S) < 0.1 d; wrong: a pose with ADD(-S) ≥ 0.1 d; no pose: PnP or the localiser found none "
-        "(always flagged). `valid` = enough inliers and score ≥ threshold (docs/guide/convert.md, Pose confidence); "
-        "the threshold is the model's, set on validation poses for a 5 % false-alarm rate, unless fitted on this "
-        "set (--fit-confidence; then the figures are in-sample). The ROC sweeps the threshold over the poses; its "
-        "5 % column is the best detection at ≤ 5 % false alarm with τ chosen on this set.",
-    ]
-    return lines
-
-
-def write_plots(out: Path, metrics: dict) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    written = []
-    runs = metrics["runs"]
-    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
-    for label, r in runs.items():
-        k = r["aggregate"]["keypoints"]["pck_at_c"]
-        if k["pck"] is not None:
-            ax.plot(k["c_px"], k["pck"], marker="o", ms=3, label=label)
-    ax.set(
-        xlabel="threshold c (px)",
-        ylabel="PCK@c (in-frame keypoints)",
-        ylim=(0, 1.02),
-        xlim=(0, 20),
-        title="PCK@c (PK-ROKED Fig. 3)",
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    written.append(out / "pck_at_c.png")
-    fig.savefig(written[-1])
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
-    first = next(iter(runs.values()))["aggregate"]["keypoints"]["precision_at_s"]
-    s = np.asarray(first["s"])
-    ss = np.linspace(0, 3, 200)
-    ax.plot(ss, ke.ideal_precision_chi2(ss), "k-", lw=1.5, label="ideal 2-D: 1 − exp(−s²/2)")
-    ax.plot(ss, ke.ideal_precision_erf(ss), "k:", lw=1.2, label="ideal erf(s/√2) (paper's axis)")
-    for label, r in runs.items():
-        p = r["aggregate"]["keypoints"]["precision_at_s"]
-        if p["chi2"] is not None:
-            line = ax.plot(s, p["chi2"], marker="o", ms=3, label=f"{label} (radius s)")[0]
-            ax.plot(
-                s, p["erf"], marker="x", ms=3, ls="--", color=line.get_color(), label=f"{label} (erf radius)"
-            )
-    ax.set(
-        xlabel="sigma multiplier s",
-        ylabel="precision@s",
-        ylim=(0, 1.02),
-        xlim=(0, 3.05),
-        title="precision@s (PK-ROKED Fig. 4)",
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6)
-    fig.tight_layout()
-    written.append(out / "precision_at_s.png")
-    fig.savefig(written[-1])
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
-    for label, r in runs.items():
-        c = r["aggregate"]["add_accuracy_curve"]
-        ax.plot(c["threshold_mm"], c["accuracy"], label=label)
-    diams = sorted({round(d * 100, 3) for d in metrics.get("diameters_m", [])})
-    for d in diams:
-        ax.axvline(d, color="grey", ls=":", lw=1)
-    ax.set(
-        xlabel="ADD threshold (mm)" + (" (dotted: 0.1 d)" if diams else ""),
-        ylabel="accuracy (fraction of targets)",
-        ylim=(0, 1.02),
-        xlim=(0, 100),
-        title="ADD accuracy vs threshold",
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    written.append(out / "add_accuracy.png")
-    fig.savefig(written[-1])
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
-    for label, r in runs.items():
-        c = r["aggregate"].get("confidence") or {}
-        if not c.get("available") or not c["roc"]["false_alarm"]:
-            continue
-        roc = c["roc"]
-        line = ax.plot(roc["false_alarm"], roc["detection"], label=f"{label} (AUC {_fmt(roc['auc'], 1, 3)})")[
-            0
-        ]
-        if c["false_alarm"] is not None and c["wrong_flagged"] is not None:
-            ax.plot([c["false_alarm"]], [c["wrong_flagged"]], "o", color=line.get_color(), ms=5)
-    ax.axvline(0.05, color="grey", ls=":", lw=1)
-    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls="--")
-    ax.set(
-        xlabel="correct poses flagged (false alarm)",
-        ylabel="wrong poses flagged (ADD(-S) ≥ 0.1 d)",
-        xlim=(0, 1),
-        ylim=(0, 1.02),
-        title="Pose confidence ROC (dot: the model's threshold)",
-    )
-    ax.grid(alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    written.append(out / "confidence_roc.png")
-    fig.savefig(written[-1])
-    plt.close(fig)
-    return written
-
-
-def write_outputs(out: Path, metrics: dict, runs: list[Run]) -> list[Path]:
-    """metrics.json, estimates.csv (first run; estimates_<label>.csv for every run when several), report.md,
-    plots. Returns the written paths."""
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    p = out / "metrics.json"
-    p.write_text(json.dumps(clean_json(metrics), indent=1, allow_nan=False))
-    written.append(p)
-    p = out / "estimates.csv"
-    write_bop_csv(p, bop_estimates(runs[0].records))
-    written.append(p)
-    if len(runs) > 1:
-        for run in runs:
-            p = out / f"estimates_{_safe(run.label)}.csv"
-            write_bop_csv(p, bop_estimates(run.records))
-            written.append(p)
-    p = out / "report.md"
-    p.write_text(report_markdown(metrics))
-    written.append(p)
-    written += write_plots(out, metrics)
-    return written
-
-
-def _safe(label: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in label)
+# ---------------------------------------------------------------------------------------------- JSON
 
 
 def clean_json(o):
