@@ -6,19 +6,21 @@ image is warped with cv2.warpAffine, which samples dst(p) = src(A^-1 p) on the s
 image content and the keypoints move together exactly. keyloc does not use albumentations' geometric transforms:
 in albumentations 2.0.8, Resize maps keypoints as x*s while the image content moves to (x + 0.5)*s - 0.5.
 
-- resize_affine: the full image resized, u' = (u + 0.5) * W'/W - 0.5;
-- crop_affine: a box (padded, grown to the input aspect) resized onto the input;
+- resize_affine (keyloc.affine): the full image resized, u' = (u + 0.5) * W'/W - 0.5;
+- crop_affine (keyloc.affine) of square_box: a box (padded, grown to the input aspect) resized onto the input;
 - augment_affine: rotation, scale and translation about the input centre, and an optional horizontal flip
   (off by default: a mirrored rigid object is a different object, and keypoint identities would need swapping);
-- warp: applies A (pre-shrinking with INTER_AREA when A shrinks a lot, to avoid aliasing).
+- warp (keyloc.affine): applies A (blurring first where A shrinks an axis, to avoid aliasing).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-import cv2
 import numpy as np
+
+# the affines and the warp are the core package's (keyloc/affine.py); kept importable under these names
+from keyloc.affine import apply_affine, compose, crop_affine, invert, resize_affine, warp  # noqa: F401
 
 
 @dataclass(frozen=True)
@@ -47,30 +49,6 @@ class PhotometricAug:
         return asdict(self)
 
 
-def apply_affine(A: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """uv [..., 2] -> A @ [u, v, 1]."""
-    uv = np.asarray(uv, dtype=np.float64)
-    return uv @ A[:, :2].T + A[:, 2]
-
-
-def compose(A2: np.ndarray, A1: np.ndarray) -> np.ndarray:
-    """The affine A2 after A1."""
-    M1 = np.vstack([A1, [0.0, 0.0, 1.0]])
-    M2 = np.vstack([A2, [0.0, 0.0, 1.0]])
-    return (M2 @ M1)[:2]
-
-
-def invert(A: np.ndarray) -> np.ndarray:
-    return np.linalg.inv(np.vstack([A, [0.0, 0.0, 1.0]]))[:2]
-
-
-def resize_affine(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
-    """u' = (u + 0.5) * sx - 0.5, sx = W'/W (and the same for v): pixel edges map onto pixel edges."""
-    sy = dst_hw[0] / src_hw[0]
-    sx = dst_hw[1] / src_hw[1]
-    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
-
-
 def square_box(box: np.ndarray, pad: float, aspect_wh: float) -> tuple[np.ndarray, np.ndarray]:
     """(centre, size_wh) of box (x0, y0, x1, y1), padded by `pad` of its size on every side and grown to
     width/height = aspect_wh. Box corners are continuous image coordinates."""
@@ -83,16 +61,6 @@ def square_box(box: np.ndarray, pad: float, aspect_wh: float) -> tuple[np.ndarra
     else:
         h = w / aspect_wh
     return c, np.array([w, h])
-
-
-def crop_affine(centre: np.ndarray, size_wh: np.ndarray, dst_hw: tuple[int, int]) -> np.ndarray:
-    """Map the image region [c - size/2, c + size/2] (continuous coordinates) onto the input's pixel edges
-    [-0.5, W' - 0.5] x [-0.5, H' - 0.5]."""
-    sx = dst_hw[1] / size_wh[0]
-    sy = dst_hw[0] / size_wh[1]
-    ox = centre[0] - size_wh[0] / 2
-    oy = centre[1] - size_wh[1] / 2
-    return np.array([[sx, 0.0, -ox * sx - 0.5], [0.0, sy, -oy * sy - 0.5]])
 
 
 def jitter_box(box: np.ndarray, jitter: float, rng: np.random.Generator) -> np.ndarray:
@@ -130,28 +98,6 @@ def similarity_affine(
     if flip:
         A = compose(np.array([[-1.0, 0.0, w - 1.0], [0.0, 1.0, 0.0]]), A)
     return A
-
-
-def warp(image: np.ndarray, A: np.ndarray, dst_hw: tuple[int, int], border_value: int = 0) -> np.ndarray:
-    """Warp image by A onto a dst_hw canvas (bilinear). Where A shrinks a source axis by s < 1 the source is
-    first blurred with a Gaussian of 0.6/s source px (0.6 output px), an anti-aliasing filter that keeps a small
-    feature's intensity centroid exactly where its keypoint goes (a plain area or bilinear shrink snaps it to
-    the output grid, up to 0.5 px off)."""
-    sx, sy = np.linalg.norm(A[:, :2], axis=0)  # how much A scales each source axis
-    src = image
-    if sx < 0.999 or sy < 0.999:
-        sig_x = 0.6 / sx if sx < 0.999 else 0.0
-        sig_y = 0.6 / sy if sy < 0.999 else 0.0
-        src = cv2.GaussianBlur(image, (0, 0), sigmaX=max(sig_x, 1e-3), sigmaY=max(sig_y, 1e-3))
-    h, w = dst_hw
-    return cv2.warpAffine(
-        src,
-        A.astype(np.float64),
-        (w, h),
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=(border_value,) * 3,
-    )
 
 
 class Photometric:

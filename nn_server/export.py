@@ -22,7 +22,6 @@ before it is reported: onnxruntime runs each graph on a random input and must ag
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import os
 import warnings
@@ -32,19 +31,21 @@ import numpy as np
 import torch
 from torch import nn
 
+from keyloc.decode import DECODERS, LOCALIZER_CELL_CENTRE, LOCALIZER_STRIDE
+from keyloc.formats.onnx import FILES, FORMAT, GRAPHS, MANIFEST, VERSION, sha256
+
 from .two_stage import TwoStage
 
-# The reader (clients/onnx_predict.py) keeps its own copy of these names: it must not import nn_server (torch).
-FORMAT = "keyloc.onnx"
-VERSION = 1
-MANIFEST = "keyloc_onnx.json"
-FILES = {
-    "localizer": "localizer.onnx",
-    "keypoints_prefix": "keypoints_prefix.onnx",
-    "keypoints_head": "keypoints_head.onnx",
-}
+# The folder's names (FORMAT, VERSION, MANIFEST, FILES, GRAPHS) are keyloc/formats/onnx.py's, which the
+# torch-free reader (clients/onnx_predict.py) imports too.
 DEFAULT_OPSET = 17
 CHECK_TOL = 1e-4  # max |onnxruntime - torch fp32| an export must meet on its random check inputs
+# each graph's dynamic axes: the batch b of the localiser and the prefix, the passes t of the head
+DYNAMIC_AXES = {
+    "localizer": {n: {0: "b"} for n in ("image", "heat", "offset", "size")},
+    "keypoints_prefix": {"crop": {0: "b"}, "features": {0: "b"}},
+    "keypoints_head": {"mask": {0: "t"}, "logits": {0: "t"}},
+}
 
 
 class ExportError(ValueError):
@@ -135,14 +136,6 @@ def _export(graph: nn.Module, args: tuple, path: Path, inputs: list[str], output
             )
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 # ------------------------------------------------------------------------------------------------- manifest
 
 
@@ -162,13 +155,142 @@ def calibration_bins(model: TwoStage) -> dict | None:
     return {"edges": [float(e) for e in b["edges"]], "scales": [float(v) for v in b["scales"]]}
 
 
+# The input conventions every graph shares (the image and crop inputs, the warp that makes them).
+INPUT_RULES = {
+    "color": "RGB",
+    "dtype": "uint8",
+    "to_float": "x = pixel / 255 (float32, [0, 1]); no mean/std normalisation",
+    "layout": "NCHW",
+    "channels_last": "irrelevant: a torch memory layout; the graphs take plain NCHW float32 tensors",
+    "pixel_rule": "integer coordinates are pixel centres; pixel i covers [i - 0.5, i + 0.5]",
+    "warp": "cv2.warpAffine(src, A, (w, h), INTER_LINEAR, BORDER_CONSTANT 0) where src is the image, "
+    "first blurred with cv2.GaussianBlur(sigmaX = 0.6 / sx, sigmaY = 0.6 / sy) on each axis whose "
+    "scale s = norm of A's column is below 0.999 (other axis sigma 1e-3)",
+}
+
+
+def _source_part(model: TwoStage, source: str | None) -> dict:
+    """Where the export came from: the checkpoint, its networks and their training steps."""
+    return {
+        "checkpoint": source,
+        "keypoint_model": model.kp.model_cfg.name,
+        "localizer_model": model.loc.model_cfg.name,
+        "keypoint_step": int(model.kp.step_count),
+        "localizer_step": int(model.loc.step_count),
+        "torch_version": torch.__version__,
+    }
+
+
+def _localizer_part(model: TwoStage) -> dict:
+    """The localiser graph's sizes and the rules that turn its outputs into a box (keyloc.decode)."""
+    hl, wl = model.config.localizer_hw
+    s, c = LOCALIZER_STRIDE, LOCALIZER_CELL_CENTRE
+    cells = [hl // s, wl // s]
+    return {
+        "file": FILES["localizer"],
+        "input_hw": [int(hl), int(wl)],
+        "inputs": {"image": ["b", 3, int(hl), int(wl)]},
+        "outputs": {"heat": ["b", 1, *cells], "offset": ["b", 2, *cells], "size": ["b", 2, *cells]},
+        "resize": "A = [[sx, 0, 0.5 sx - 0.5], [0, sy, 0.5 sy - 0.5]], sx = W_in / W_image, "
+        "sy = H_in / H_image (pixel edges onto pixel edges)",
+        "stride": s,
+        "cell_centre": f"cell (x, y) has its centre at input px ({s} x + {c}, {s} y + {c})",
+        "score": "sigmoid(heat)",
+        "nms": "3x3 max-pool, stride 1, padding 1: a cell is a peak when its score equals the pool's; "
+        "peaks are ranked by score (the best is the heat map's maximum)",
+        "centre": f"u = {s} x + {c} + offset[0], v = {s} y + {c} + offset[1] (input px)",
+        "box_size": "w = exp(size[0]), h = exp(size[1]) (input px pixel extents)",
+        "to_image": "u_img = (u - A[0][2]) / A[0][0], w_img = w / A[0][0] (and v, h with row 1)",
+        "box": "(u - (w - 1) / 2, v - (h - 1) / 2, u + (w - 1) / 2, v + (h - 1) / 2), pixel centres",
+        "min_score": float(model.config.min_score),
+        "not_found": "the best peak's score below min_score: the object is absent or not recognisable",
+    }
+
+
+def _crop_part(model: TwoStage) -> dict:
+    """The crop rule (keyloc.affine.crop_affine_for_box) and its inverse."""
+    return {
+        "size": int(model.config.crop_size),
+        "side_scale": float(model.config.side_scale),
+        "side": "side = side_scale * max(x1 - x0 + 1, y1 - y0 + 1, 2) for the box (x0, y0, x1, y1)",
+        "affine": "c = ((x0 + x1) / 2, (y0 + y1) / 2), k = size / side, "
+        "A = [[k, 0, -(c_x - side / 2) k - 0.5], [0, k, -(c_y - side / 2) k - 0.5]]: the square "
+        "[c - side / 2, c + side / 2] onto the crop's pixel edges [-0.5, size - 0.5]",
+        "to_image": "uv_img = A^-1 [uv_crop, 1]; cov_img = D cov_crop D^T with D = (A^-1)[:, :2]",
+    }
+
+
+def _keypoint_network_part(model: TwoStage, feature_channels: int) -> dict:
+    """The prefix and head graphs' sizes and the stride rule of their logits."""
+    s, crop, c = model.kp.heatmap.stride, model.config.crop_size, int(feature_channels)
+    cells = [crop // s, crop // s]
+    return {
+        "prefix": {
+            "file": FILES["keypoints_prefix"],
+            "inputs": {"crop": ["b", 3, int(crop), int(crop)]},
+            "outputs": {"features": ["b", c, *cells]},
+        },
+        "head": {
+            "file": FILES["keypoints_head"],
+            "inputs": {"features": [1, c, *cells], "mask": ["t", c, *cells]},
+            "outputs": {"logits": ["t", len(model.keypoint_names), *cells]},
+            "computes": "logits = head(features * mask), features broadcast over the t masks",
+        },
+        "heatmap_stride": int(s),
+        "heatmap_hw": cells,
+        "cell_to_px": f"crop px = {s} * cell + {(s - 1) / 2} (cell (x, y) centre)",
+        "softmax": "per pass and keypoint, a spatial softmax over the h * w cells of the logits",
+    }
+
+
+def _dropout_part(model: TwoStage) -> dict:
+    """The head's dropout masks (the caller draws them: no random number generator lives in a graph)."""
+    return {
+        "p": float(model.kp.model.dropout.p),
+        "mask": "mask = keep / (1 - p), keep ~ Bernoulli(1 - p) i.i.d. per element of [t, C, h, w] "
+        "(MCDropout's inverted dropout: x * keep / (1 - p))",
+        "deterministic": "t = 1 with a mask of ones (dropout off: what torch's eval pass computes)",
+        "default_t": 20,
+    }
+
+
+def _decoder_part(model: TwoStage) -> dict:
+    """The per-pass decoders (keyloc.decode.decode_softmax) and which one the model uses."""
+    return {
+        "name": model.config.decoder,
+        "choices": list(DECODERS),
+        "formulas": {
+            "dark": "P = softmax; (mx, my) = argmax P; Newton step on log(max(P, 1e-10)) about it with "
+            "central differences (dx, dy, dxx, dyy, dxy = 0.25 (P[+1,+1] - P[+1,-1] - P[-1,+1] + "
+            "P[-1,-1]) of log P); the 2-D step when both axes are inside the map, dxx < 0 and "
+            "det > 1e-12, else a 1-D step -d/dd on each inside axis with dd < -1e-12; offset clipped "
+            "to [-1, 1] cells",
+            "local": "the P-weighted mean of the 5x5 cells about the argmax (zero outside the map)",
+            "softargmax": "the P-weighted mean over the whole map",
+        },
+        "per_pass": "decode each pass; uv = mean over the t passes (cells -> crop px by cell_to_px)",
+        "score": "the P mass in the 3x3 cells about the argmax, mean over the t passes",
+    }
+
+
+def _covariance_part(model: TwoStage) -> dict:
+    """The mixture covariance (keyloc.decode.softmax_mixture) and the calibration that scales it."""
+    scale, bins = calibration_scale(model), calibration_bins(model)
+    return {
+        "method": "softmax_mixture",
+        "formula": "per pass i: mean mu_i and covariance S_i of P_i over the cell centres; "
+        "Sigma = mean_i S_i + mean_i (mu_i - mu)(mu_i - mu)^T, mu = mean_i mu_i; "
+        "cov_crop = stride^2 Sigma + (stride^2 / 12) I (crop px^2); cov_img = D cov_crop D^T",
+        "calibration_scale": scale,
+        "calibration_bins": bins,
+        "calibrated": bins is not None or scale != 1.0,
+        "apply": "cov_img * s per keypoint: with calibration_bins, s = scales[j], j = the number of edges "
+        "<= the keypoint's score (numpy.digitize); else s = calibration_scale",
+    }
+
+
 def manifest(model: TwoStage, opset: int, feature_channels: int, source: str | None) -> dict:
     """The keyloc_onnx.json of an export (without its "files" checksums): all a runtime needs besides the graphs."""
-    cfg = model.config
-    s = model.kp.heatmap.stride
-    crop = cfg.crop_size
-    hl, wl = cfg.localizer_hw
-    p = float(model.kp.model.dropout.p)
     from protocol import keyloc_version
 
     return {
@@ -176,110 +298,14 @@ def manifest(model: TwoStage, opset: int, feature_channels: int, source: str | N
         "version": VERSION,
         "keyloc_version": keyloc_version(),
         "opset": int(opset),
-        "source": {
-            "checkpoint": source,
-            "keypoint_model": model.kp.model_cfg.name,
-            "localizer_model": model.loc.model_cfg.name,
-            "keypoint_step": int(model.kp.step_count),
-            "localizer_step": int(model.loc.step_count),
-            "torch_version": torch.__version__,
-        },
-        "input": {
-            "color": "RGB",
-            "dtype": "uint8",
-            "to_float": "x = pixel / 255 (float32, [0, 1]); no mean/std normalisation",
-            "layout": "NCHW",
-            "channels_last": "irrelevant: a torch memory layout; the graphs take plain NCHW float32 tensors",
-            "pixel_rule": "integer coordinates are pixel centres; pixel i covers [i - 0.5, i + 0.5]",
-            "warp": "cv2.warpAffine(src, A, (w, h), INTER_LINEAR, BORDER_CONSTANT 0) where src is the image, "
-            "first blurred with cv2.GaussianBlur(sigmaX = 0.6 / sx, sigmaY = 0.6 / sy) on each axis whose "
-            "scale s = norm of A's column is below 0.999 (other axis sigma 1e-3)",
-        },
-        "localizer": {
-            "file": FILES["localizer"],
-            "input_hw": [int(hl), int(wl)],
-            "inputs": {"image": ["b", 3, int(hl), int(wl)]},
-            "outputs": {
-                "heat": ["b", 1, hl // 4, wl // 4],
-                "offset": ["b", 2, hl // 4, wl // 4],
-                "size": ["b", 2, hl // 4, wl // 4],
-            },
-            "resize": "A = [[sx, 0, 0.5 sx - 0.5], [0, sy, 0.5 sy - 0.5]], sx = W_in / W_image, "
-            "sy = H_in / H_image (pixel edges onto pixel edges)",
-            "stride": 4,
-            "cell_centre": "cell (x, y) has its centre at input px (4 x + 1.5, 4 y + 1.5)",
-            "score": "sigmoid(heat)",
-            "nms": "3x3 max-pool, stride 1, padding 1: a cell is a peak when its score equals the pool's; "
-            "peaks are ranked by score (the best is the heat map's maximum)",
-            "centre": "u = 4 x + 1.5 + offset[0], v = 4 y + 1.5 + offset[1] (input px)",
-            "box_size": "w = exp(size[0]), h = exp(size[1]) (input px pixel extents)",
-            "to_image": "u_img = (u - A[0][2]) / A[0][0], w_img = w / A[0][0] (and v, h with row 1)",
-            "box": "(u - (w - 1) / 2, v - (h - 1) / 2, u + (w - 1) / 2, v + (h - 1) / 2), pixel centres",
-            "min_score": float(cfg.min_score),
-            "not_found": "the best peak's score below min_score: the object is absent or not recognisable",
-        },
-        "crop": {
-            "size": int(crop),
-            "side_scale": float(cfg.side_scale),
-            "side": "side = side_scale * max(x1 - x0 + 1, y1 - y0 + 1, 2) for the box (x0, y0, x1, y1)",
-            "affine": "c = ((x0 + x1) / 2, (y0 + y1) / 2), k = size / side, "
-            "A = [[k, 0, -(c_x - side / 2) k - 0.5], [0, k, -(c_y - side / 2) k - 0.5]]: the square "
-            "[c - side / 2, c + side / 2] onto the crop's pixel edges [-0.5, size - 0.5]",
-            "to_image": "uv_img = A^-1 [uv_crop, 1]; cov_img = D cov_crop D^T with D = (A^-1)[:, :2]",
-        },
-        "keypoint_network": {
-            "prefix": {
-                "file": FILES["keypoints_prefix"],
-                "inputs": {"crop": ["b", 3, int(crop), int(crop)]},
-                "outputs": {"features": ["b", int(feature_channels), crop // s, crop // s]},
-            },
-            "head": {
-                "file": FILES["keypoints_head"],
-                "inputs": {
-                    "features": [1, int(feature_channels), crop // s, crop // s],
-                    "mask": ["t", int(feature_channels), crop // s, crop // s],
-                },
-                "outputs": {"logits": ["t", len(model.keypoint_names), crop // s, crop // s]},
-                "computes": "logits = head(features * mask), features broadcast over the t masks",
-            },
-            "heatmap_stride": int(s),
-            "heatmap_hw": [crop // s, crop // s],
-            "cell_to_px": f"crop px = {s} * cell + {(s - 1) / 2} (cell (x, y) centre)",
-            "softmax": "per pass and keypoint, a spatial softmax over the h * w cells of the logits",
-        },
-        "dropout": {
-            "p": p,
-            "mask": "mask = keep / (1 - p), keep ~ Bernoulli(1 - p) i.i.d. per element of [t, C, h, w] "
-            "(MCDropout's inverted dropout: x * keep / (1 - p))",
-            "deterministic": "t = 1 with a mask of ones (dropout off: what torch's eval pass computes)",
-            "default_t": 20,
-        },
-        "decoder": {
-            "name": cfg.decoder,
-            "choices": ["dark", "local", "softargmax"],
-            "formulas": {
-                "dark": "P = softmax; (mx, my) = argmax P; Newton step on log(max(P, 1e-10)) about it with "
-                "central differences (dx, dy, dxx, dyy, dxy = 0.25 (P[+1,+1] - P[+1,-1] - P[-1,+1] + "
-                "P[-1,-1]) of log P); the 2-D step when both axes are inside the map, dxx < 0 and "
-                "det > 1e-12, else a 1-D step -d/dd on each inside axis with dd < -1e-12; offset clipped "
-                "to [-1, 1] cells",
-                "local": "the P-weighted mean of the 5x5 cells about the argmax (zero outside the map)",
-                "softargmax": "the P-weighted mean over the whole map",
-            },
-            "per_pass": "decode each pass; uv = mean over the t passes (cells -> crop px by cell_to_px)",
-            "score": "the P mass in the 3x3 cells about the argmax, mean over the t passes",
-        },
-        "covariance": {
-            "method": "softmax_mixture",
-            "formula": "per pass i: mean mu_i and covariance S_i of P_i over the cell centres; "
-            "Sigma = mean_i S_i + mean_i (mu_i - mu)(mu_i - mu)^T, mu = mean_i mu_i; "
-            "cov_crop = stride^2 Sigma + (stride^2 / 12) I (crop px^2); cov_img = D cov_crop D^T",
-            "calibration_scale": calibration_scale(model),
-            "calibration_bins": calibration_bins(model),
-            "calibrated": calibration_bins(model) is not None or calibration_scale(model) != 1.0,
-            "apply": "cov_img * s per keypoint: with calibration_bins, s = scales[j], j = the number of edges "
-            "<= the keypoint's score (numpy.digitize); else s = calibration_scale",
-        },
+        "source": _source_part(model, source),
+        "input": dict(INPUT_RULES),
+        "localizer": _localizer_part(model),
+        "crop": _crop_part(model),
+        "keypoint_network": _keypoint_network_part(model, feature_channels),
+        "dropout": _dropout_part(model),
+        "decoder": _decoder_part(model),
+        "covariance": _covariance_part(model),
         "keypoints": {
             "sha256": model.keypoints_sha256,
             "names": list(model.keypoint_names),
@@ -294,7 +320,7 @@ def manifest(model: TwoStage, opset: int, feature_channels: int, source: str | N
             "pnp": "ransac+epnp_iterative+lm",
             "ransac_px": 5.0,
             "min_score": 0.0,
-            "refine": bool(cfg.refine),
+            "refine": bool(model.config.refine),
         },
         # the checkpoint's fitted pose confidence (keyloc/convert/confidence.py), null when none was fitted
         "pose_confidence": model.kp.calibration.get("pose_confidence"),
@@ -331,14 +357,16 @@ def export_two_stage(
     c = int(feats.shape[1])
     keep = torch.bernoulli(torch.full((2, *feats.shape[1:]), 0.9), generator=g)
     mask = keep / 0.9
-    _export(loc, (x_loc,), out / FILES["localizer"], ["image"], ["heat", "offset", "size"],
-            {n: {0: "b"} for n in ("image", "heat", "offset", "size")}, opset)  # fmt: skip
-    _export(prefix, (x_crop,), out / FILES["keypoints_prefix"], ["crop"], ["features"],
-            {"crop": {0: "b"}, "features": {0: "b"}}, opset)  # fmt: skip
-    _export(head, (feats, mask), out / FILES["keypoints_head"], ["features", "mask"], ["logits"],
-            {"mask": {0: "t"}, "logits": {0: "t"}}, opset)  # fmt: skip
+    graphs = {
+        "localizer": (loc, (x_loc,)),
+        "keypoints_prefix": (prefix, (x_crop,)),
+        "keypoints_head": (head, (feats, mask)),
+    }
+    for key, (graph, args) in graphs.items():
+        ins, outs = GRAPHS[key]
+        _export(graph, args, out / FILES[key], list(ins), list(outs), DYNAMIC_AXES[key], opset)
     man = manifest(model, opset, c, source)
-    man["files"] = {k: {"path": v, "sha256": _sha256(out / v)} for k, v in FILES.items()}
+    man["files"] = {k: {"path": v, "sha256": sha256(out / v)} for k, v in FILES.items()}
     if check:
         diffs = check_export(out, model, seed=1)
         worst = max(diffs.values())

@@ -1,8 +1,8 @@
 """Heatmaps: the one place that owns the stride, the sigma and the pixel rule.
 
-Pixel rule (OpenCV, integer coordinates are pixel centres). A heatmap of stride s has one cell per s x s block
-of input pixels; cell (i, j) covers input pixels [s*j, s*j + s - 1] horizontally, so its centre is at input
-pixel s*j + (s - 1)/2. Hence
+Pixel rule (OpenCV, integer coordinates are pixel centres; the functions are keyloc.decode's). A heatmap of
+stride s has one cell per s x s block of input pixels; cell (i, j) covers input pixels [s*j, s*j + s - 1]
+horizontally, so its centre is at input pixel s*j + (s - 1)/2. Hence
 
     input pixel (u, v)  ->  heatmap coordinates (x, y) = ((u - (s-1)/2) / s, (v - (s-1)/2) / s)
     heatmap (x, y)      ->  input pixel (u, v)         = (s*x + (s-1)/2, s*y + (s-1)/2)
@@ -21,6 +21,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+
+# the stride rule and DARK's step are the core package's (keyloc/decode.py), shared with the ONNX runtime
+from keyloc.decode import dark_offsets, heatmap_to_image, image_to_heatmap
 
 DECODERS = ("dark", "argmax")
 
@@ -61,18 +64,6 @@ class HeatmapSpec:
         if unknown:
             raise ValueError(f"unknown heatmap fields {sorted(unknown)}")
         return cls(**{**known, **d})
-
-
-def image_to_heatmap(uv: np.ndarray, stride: int) -> np.ndarray:
-    """Input pixel (u, v) -> heatmap cell coordinates ((u - (s-1)/2)/s, (v - (s-1)/2)/s)."""
-    uv = np.asarray(uv, dtype=np.float64)
-    return (uv - (stride - 1) / 2.0) / stride
-
-
-def heatmap_to_image(xy: np.ndarray, stride: int) -> np.ndarray:
-    """Heatmap cell coordinates (x, y) -> input pixel (s*x + (s-1)/2, s*y + (s-1)/2)."""
-    xy = np.asarray(xy, dtype=np.float64)
-    return xy * stride + (stride - 1) / 2.0
 
 
 def render_gaussians(
@@ -159,44 +150,9 @@ def decode(
     score = flat[np.arange(n), my, mx]
     xy = np.stack([mx, my], axis=1).astype(np.float64)
     if decoder == "dark":
-        xy += _dark_offsets(flat, mx, my)
+        xy += dark_offsets(flat, mx, my)
     uv = heatmap_to_image(xy, stride)
     return uv.reshape(*lead, 2), score.reshape(lead).astype(np.float64)
-
-
-def _dark_offsets(flat: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
-    n, h, w = flat.shape
-    floor = 1e-10
-    # Pad with edge values so that indices are always valid; the masks below drop border axes.
-    lg = np.log(np.maximum(np.pad(flat, ((0, 0), (1, 1), (1, 1)), mode="edge"), floor))
-    r = np.arange(n)
-    cy, cx = my + 1, mx + 1
-
-    def at(dy: int, dx: int) -> np.ndarray:
-        return lg[r, cy + dy, cx + dx]
-
-    c = at(0, 0)
-    dx = 0.5 * (at(0, 1) - at(0, -1))
-    dy = 0.5 * (at(1, 0) - at(-1, 0))
-    dxx = at(0, 1) - 2 * c + at(0, -1)
-    dyy = at(1, 0) - 2 * c + at(-1, 0)
-    dxy = 0.25 * (at(1, 1) - at(1, -1) - at(-1, 1) + at(-1, -1))
-    x_ok = (mx > 0) & (mx < w - 1)
-    y_ok = (my > 0) & (my < h - 1)
-    off = np.zeros((n, 2))
-    det = dxx * dyy - dxy * dxy
-    full = x_ok & y_ok & (dxx < 0) & (det > 1e-12)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ox = -(dyy * dx - dxy * dy) / det
-        oy = -(dxx * dy - dxy * dx) / det
-        off[full, 0] = ox[full]
-        off[full, 1] = oy[full]
-        # Per-axis 1-D fit where the 2-D Hessian is unusable.
-        ax = ~full & x_ok & (dxx < -1e-12)
-        ay = ~full & y_ok & (dyy < -1e-12)
-        off[ax, 0] = -dx[ax] / dxx[ax]
-        off[ay, 1] = -dy[ay] / dyy[ay]
-    return np.clip(np.nan_to_num(off), -1.0, 1.0)
 
 
 def soft_argmax(logits: torch.Tensor, stride: int) -> torch.Tensor:

@@ -2,20 +2,22 @@
 around it. Both are nn_server Trainers (nn_server/trainer.py) with their own optimiser; this module holds the
 rules that join them and the data that trains them.
 
-Crop rule (one function, composite.crop_affine_for_box, for training and inference): a square of side
+Crop rule (one function, keyloc.affine.crop_affine_for_box, for training and inference): a square of side
 `side_scale` (1.25) times the larger side of the object's amodal box, about the box centre, resized to
 `crop_size` (128). In training the box is the ground truth, its side scaled by a log-uniform factor in
 `scale_jitter` (0.85-1.15) and its centre shifted by up to `shift_jitter` (10 %) of the side: what an imperfect
 localiser gives. At inference the box comes from the localiser (or the caller, or the box of a first pose:
 `refine`), never from ground truth.
 
-Localiser: nn_server.nets.centernet on the image resized to 160x120 (augment.resize_affine). Its target is the
-amodal box's centre and size. A few training frames hold no object (`negative_p`), so its peak score says when
+Localiser: nn_server.nets.centernet on the image resized to 160x120 (keyloc.affine.resize_affine). Its target
+is the amodal box's centre and size. A few training frames hold no object (`negative_p`), so its peak score says when
 the object is absent.
 
 Keypoints: the crop network's spatial softmax per keypoint, decoded by `decoder` ("dark", "local", "softargmax";
 chosen on a validation split), with MC dropout (t passes of the network's head, nn_server.uncertainty) and the
-covariance of the mixture of the t softmaxes (uncertainty/covariance.softmax_mixture), times a calibrated scale.
+covariance of the mixture of the t softmaxes, times a calibrated scale. The numpy rules (decode_softmax,
+softmax_mixture, binned_scale, the crop and its inverse) are the core package's (keyloc/decode.py,
+keyloc/affine.py), which the torch-free ONNX runtime (clients/onnx_predict.py) applies too.
 
 Training data are pool views (keyloc/formats/pool.py) composited by nn_server/composite.py: each
 draw gives a new background, new clutter and a new crop jitter.
@@ -37,6 +39,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from keyloc.affine import (
+    box_from_centre_size,  # noqa: F401  (kept importable here)
+    crop_affine_for_box,
+    crop_to_image,
+)
+from keyloc.decode import (
+    DECODERS,  # noqa: F401  (kept importable here)
+    LOCALIZER_STRIDE,
+    binned_scale,
+    decode_softmax,
+    detection_to_image,
+    softmax_mixture,
+)
+
 from . import augment as G
 from . import checkpoint as C
 from . import composite as CP
@@ -50,7 +66,6 @@ from .two_stage_data import (  # noqa: F401  (TwoStageConfig and the defaults ar
 )
 
 KIND = "two_stage"
-DECODERS = ("dark", "local", "softargmax")
 
 
 @dataclass
@@ -66,55 +81,11 @@ class ObjectGeometry:
         return dataclasses.asdict(self)
 
 
-def box_from_centre_size(u: float, v: float, w: float, h: float) -> np.ndarray:
-    """The (x_min, y_min, x_max, y_max) pixel-centre box whose pixel extents (x_max - x_min + 1) are w, h."""
-    return np.array([u - (w - 1) / 2.0, v - (h - 1) / 2.0, u + (w - 1) / 2.0, v + (h - 1) / 2.0])
-
-
 def box_from_pose(hull_m: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray | None:
     """keyloc.convert.crop.box_from_hull (kept under this name for callers of this module)."""
     from keyloc.convert.crop import box_from_hull
 
     return box_from_hull(hull_m, K, R, t)
-
-
-# ------------------------------------------------------------------------------------------------- decoding
-
-
-def decode_softmax(logits: np.ndarray, stride: int, decoder: str) -> tuple[np.ndarray, np.ndarray]:
-    """(uv [..., 2] input px, score [...]) from softmax logits [..., h, w].
-
-    dark: Newton step on the log-probability (= the logits up to a constant) about the argmax, as heatmaps.decode;
-    local: the softmax-weighted mean over the 5x5 cells about the argmax; softargmax: over the whole map.
-    score: the probability mass in the 3x3 cells about the argmax (1 for a sharp peak, small for a diffuse map).
-    """
-    from .heatmaps import decode, heatmap_to_image
-
-    z = np.asarray(logits, np.float64)
-    lead, (h, w) = z.shape[:-2], z.shape[-2:]
-    flat = z.reshape(-1, h, w)
-    flat = flat - flat.max(axis=(1, 2), keepdims=True)
-    p = np.exp(flat)
-    p /= p.sum(axis=(1, 2), keepdims=True)
-    n = flat.shape[0]
-    idx = p.reshape(n, -1).argmax(axis=1)
-    my, mx = np.divmod(idx, w)
-    padded = np.pad(p, ((0, 0), (2, 2), (2, 2)))
-    win5 = np.stack([padded[i, my[i] : my[i] + 5, mx[i] : mx[i] + 5] for i in range(n)])
-    score = win5[:, 1:4, 1:4].sum(axis=(1, 2))
-    if decoder == "dark":
-        uv, _ = decode(p, stride, "dark")
-        uv = uv.reshape(n, 2)
-    elif decoder == "local":
-        oy, ox = np.mgrid[-2:3, -2:3]
-        m = win5.sum(axis=(1, 2))
-        xy = np.stack([mx + (win5 * ox).sum(axis=(1, 2)) / m, my + (win5 * oy).sum(axis=(1, 2)) / m], axis=1)
-        uv = heatmap_to_image(xy, stride)
-    else:
-        xs, ys = np.arange(w), np.arange(h)
-        xy = np.stack([(p.sum(axis=1) * xs).sum(axis=1), (p.sum(axis=2) * ys).sum(axis=1)], axis=1)
-        uv = heatmap_to_image(xy, stride)
-    return uv.reshape(*lead, 2), score.reshape(lead)
 
 
 # ------------------------------------------------------------------------------------------------- model
@@ -164,7 +135,7 @@ class TwoStage:
             localizer = Trainer(
                 dict(config.localizer_model),
                 InputConfig(h, w, "full"),
-                HeatmapSpec(4, 4.0, "argmax"),
+                HeatmapSpec(LOCALIZER_STRIDE, 4.0, "argmax"),
                 TrainConfig.from_dict(
                     {**DEFAULT_LOCALIZER_TRAIN, "seed": seed + 1, **config.localizer_train}
                 ),
@@ -236,24 +207,11 @@ class TwoStage:
         A = self.localizer_affine((w, h))
         x = _images_to_tensor(self.loc, G.warp(image, A, self.config.localizer_hw)[None])
         out = self.loc.forward_eval(x, bf16=False)
-        dets = []
-        for s, u, v, bw, bh, _cls in decode_centres(out, top_k)[0]:
-            cu = (u - A[0, 2]) / A[0, 0]
-            cv_ = (v - A[1, 2]) / A[1, 1]
-            fw, fh = bw / A[0, 0], bh / A[1, 1]
-            dets.append(
-                {
-                    "score": s,
-                    "box": box_from_centre_size(cu, cv_, fw, fh),
-                    "centre": [cu, cv_],
-                    "size": [fw, fh],
-                }
-            )
-        return dets
+        return [detection_to_image(A, *peak[:5]) for peak in decode_centres(out, top_k)[0]]
 
     def crop(self, image: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(crop uint8 [S, S, 3], A full px -> crop px) by the crop rule (no jitter)."""
-        A = CP.crop_affine_for_box(box, self.crop_hw, self.config.side_scale)
+        A = crop_affine_for_box(box, self.crop_hw, self.config.side_scale)
         return G.warp(image, A, self.crop_hw), A
 
     def keypoints_in_crop(
@@ -261,7 +219,6 @@ class TwoStage:
     ) -> dict:
         """MC-dropout keypoints of one crop: {"uv" [K, 2] crop px, "cov" [K, 2, 2] crop px^2 (uncalibrated),
         "score" [K], "logits" [t, K, h, w]}."""
-        from .uncertainty.covariance import softmax_mixture
         from .uncertainty.mc_dropout import deterministic_forward, mc_forward
 
         tr = self.kp
@@ -307,15 +264,10 @@ class TwoStage:
         t1 = time.perf_counter()
         crop, A = self.crop(image, np.asarray(box, np.float64))
         r = self.keypoints_in_crop(crop, t, seed, decoder)
-        Ainv = G.invert(A)
-        uv = G.apply_affine(Ainv, r["uv"])
-        D = Ainv[:, :2]
-        cov = np.einsum("ij,kjl,ml->kim", D, r["cov"], D)
+        uv, cov = crop_to_image(A, r["uv"], r["cov"])
         scale: float | np.ndarray = 1.0
         cal = self.kp.calibration if calibrated else {}
         if cal.get("softmax_bins"):
-            from .uncertainty.calibration import binned_scale
-
             scale = binned_scale(r["score"], cal["softmax_bins"])
         elif cal.get("scales", {}).get("softmax"):
             scale = float(cal["scales"]["softmax"])

@@ -55,7 +55,7 @@ def _fit(m, frames) -> None:
     """FIT_STEPS steps of the localiser on the renders' true boxes, then FIT_STEPS of the keypoint network on
     the crops at the localiser's boxes: the crops the estimator then predicts on (median errors about 1 px, so
     RANSAC's inliers are clear-cut)."""
-    from nn_server import augment as G
+    from keyloc import affine as G
     from nn_server.two_stage import _images_to_tensor
 
     small, centres, sizes = [], [], []
@@ -223,7 +223,8 @@ def test_onnxruntime_logits_equal_fp32_torch_on_random_inputs_with_torchs_own_dr
 
 
 def test_onnxruntime_logits_equal_fp32_torch_on_a_render(fitted):
-    from clients.onnx_predict import to_nchw, warp
+    from keyloc.affine import warp
+    from keyloc.formats.onnx import to_nchw
 
     m, om = fitted.model, _onnx_model(fitted)
     f = fitted.frames[1]
@@ -244,13 +245,18 @@ def test_onnxruntime_logits_equal_fp32_torch_on_a_render(fitted):
 # ------------------------------------------------------------------------------------------------- rules
 
 
-def test_the_numpy_crop_localiser_decoders_and_covariance_equal_nn_servers(fitted):
-    """clients/onnx_predict.py's copies of the crop rule, the localiser's resize and decode, the three
-    decoders and the mixture covariance against their originals, on the same inputs."""
-    from clients import onnx_predict as O
+def test_the_numpy_rules_equal_their_torch_twins_and_both_runtimes_share_the_rest(fitted):
+    """Both runtimes take the crop rule, the localiser's resize, the three decoders and the mixture covariance
+    from keyloc (affine.py, decode.py): the same crops and affines through both estimators' wrappers. The
+    numpy localiser decode equals the torch one (nets.centernet.decode_centres), and the softargmax decoder
+    the differentiable torch soft_argmax (float32) of nn_server.heatmaps."""
+    from keyloc import decode as D
+    from keyloc.affine import warp
+    from keyloc.formats.onnx import to_nchw
+    from nn_server import two_stage
+    from nn_server.heatmaps import soft_argmax
     from nn_server.nets.centernet import decode_centres
-    from nn_server.two_stage import decode_softmax
-    from nn_server.uncertainty.covariance import softmax_mixture
+    from nn_server.uncertainty import calibration, covariance
 
     m, om = fitted.model, _onnx_model(fitted)
     img = fitted.frames[0].image
@@ -261,27 +267,23 @@ def test_the_numpy_crop_localiser_decoders_and_covariance_equal_nn_servers(fitte
         assert np.array_equal(a, b) and np.array_equal(A, B), box
     A = m.localizer_affine((320, 240))
     np.testing.assert_array_equal(om.localizer_affine((320, 240)), A)
-    x = O.to_nchw(O.warp(img, A, (60, 80)))
+    x = to_nchw(warp(img, A, (60, 80)))
     names = ("heat", "offset", "size")
     out = {k: torch.from_numpy(v) for k, v in zip(names, om.sessions["localizer"].run(None, {"image": x}))}
     ref = decode_centres(out, 5)[0]
-    got = O.decode_centres(out["heat"][0].numpy(), out["offset"][0].numpy(), out["size"][0].numpy(), 5)
+    got = D.decode_centres(out["heat"][0].numpy(), out["offset"][0].numpy(), out["size"][0].numpy(), 5)
     np.testing.assert_allclose(np.array(got), np.array(ref), rtol=1e-6, atol=1e-6)
     crop, _ = om.crop(img, fitted.frames[0].box)
     logits = om.logits(crop, t=6, seed=1)
-    for dec in ("dark", "local", "softargmax"):
-        uv_ref, s_ref = decode_softmax(logits, 2, dec)
-        uv, s = O.decode_softmax(logits, 2, dec)
-        np.testing.assert_allclose(uv, uv_ref, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(s, s_ref, rtol=0, atol=1e-12)
-    mu_ref, cov_ref = softmax_mixture(logits, 2)
-    mu, cov = O.softmax_mixture(logits, 2)
-    np.testing.assert_allclose(mu, mu_ref, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(cov, cov_ref, rtol=1e-12, atol=1e-12)
+    uv, _ = D.decode_softmax(logits, 2, "softargmax")
+    np.testing.assert_allclose(soft_argmax(torch.from_numpy(logits), 2).numpy(), uv, rtol=0, atol=1e-3)
+    # one function each, not copies: the torch side's names are keyloc's
+    assert two_stage.decode_softmax is D.decode_softmax and two_stage.DECODERS is D.DECODERS
+    assert covariance.softmax_mixture is D.softmax_mixture and calibration.binned_scale is D.binned_scale
 
 
 def test_dropout_masks_follow_the_documented_convention(fitted):
-    from clients.onnx_predict import dropout_masks
+    from keyloc.formats.onnx import dropout_masks
 
     p = fitted.model.kp.model.dropout.p
     mk = dropout_masks(50, (16, 32, 32), p, seed=4)

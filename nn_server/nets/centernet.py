@@ -7,6 +7,8 @@ whole image downscaled to 160x120.
       offset [2]   the centre's sub-cell position (input px, relative to the cell centre)
       size   [2]   log of the object's amodal box width and height (input px)
 
+Cell x's centre is at input px 4 x + 1.5 (keyloc.decode.LOCALIZER_STRIDE, LOCALIZER_CELL_CENTRE).
+
 Loss (CenterNet's): the penalty-reduced focal loss (alpha 2, beta 4) of the heat map against Gaussian peaks at
 the true centres, plus L1 of offset and log size at the true centre cells. Decoding: the top peaks of the heat map
 (3x3 max-pooling as non-maximum suppression), score = sigmoid of the peak; centre = cell centre + offset; box =
@@ -23,6 +25,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from keyloc.decode import LOCALIZER_CELL_CENTRE as CELL_CENTRE
+from keyloc.decode import LOCALIZER_STRIDE as STRIDE
 
 from .common import default_init, register_model
 from .cropnet import BasicBlock
@@ -59,7 +64,7 @@ class CentreNet(nn.Module):
         self.config = cfg
         self.num_keypoints = cfg.num_classes
         self.in_channels = 3
-        self.stride = 4
+        self.stride = STRIDE
         self.stem = nn.Sequential(
             nn.Conv2d(3, cfg.stem, 3, 2, 1, bias=False), nn.BatchNorm2d(cfg.stem), nn.ReLU(True)
         )
@@ -120,7 +125,7 @@ def centernet_targets(
     """Heat target [B, 1, h, w], the true centre's cell (long [B, 2]: x, y), offset [B, 2] (input px) and log size
     [B, 2] for centres given in input px (stride-4 cells: cell j's centre is at input px 4 j + 1.5)."""
     h, w = hw
-    cell = (centre_in - 1.5) / 4.0
+    cell = (centre_in - CELL_CENTRE) / STRIDE
     ij = torch.round(cell).long()
     ij[:, 0] = ij[:, 0].clamp(0, w - 1)
     ij[:, 1] = ij[:, 1].clamp(0, h - 1)
@@ -129,7 +134,7 @@ def centernet_targets(
     gx = torch.exp(-((xs[None, :] - ij[:, :1].float()) ** 2) / (2 * sigma_cells**2))
     gy = torch.exp(-((ys[None, :] - ij[:, 1:].float()) ** 2) / (2 * sigma_cells**2))
     heat = (gy[:, :, None] * gx[:, None, :]) * present.float()[:, None, None]
-    offset = centre_in - (ij.float() * 4.0 + 1.5)
+    offset = centre_in - (ij.float() * STRIDE + CELL_CENTRE)
     log_size = torch.log(size_in.clamp_min(1.0))
     return heat[:, None], ij, offset, log_size
 
@@ -156,7 +161,8 @@ def centernet_loss(out: dict, batch: dict, cfg: CentreNetConfig) -> torch.Tensor
 
 
 def decode_centres(out: dict, k: int = 5) -> list[list[tuple[float, float, float, float, float, int]]]:
-    """Per image, the top-k peaks as (score, u, v, w, h, class) in input px (3x3 max-pool NMS)."""
+    """Per image, the top-k peaks as (score, u, v, w, h, class) in input px (3x3 max-pool NMS): the batched torch
+    twin of keyloc.decode.decode_centres (which documents the rule; the ONNX runtime uses that one)."""
     heat = torch.sigmoid(out["heat"].float())
     peaks = heat * (F.max_pool2d(heat, 3, 1, 1) == heat)
     b, c, h, w = heat.shape
@@ -170,8 +176,8 @@ def decode_centres(out: dict, k: int = 5) -> list[list[tuple[float, float, float
             y, x = divmod(rem, w)
             off = out["offset"][i, :, y, x].float()
             size = torch.exp(out["size"][i, :, y, x].float())
-            u = 4.0 * x + 1.5 + float(off[0])
-            v = 4.0 * y + 1.5 + float(off[1])
+            u = STRIDE * x + CELL_CENTRE + float(off[0])
+            v = STRIDE * y + CELL_CENTRE + float(off[1])
             items.append((float(s), u, v, float(size[0]), float(size[1]), int(cls)))
         res.append(items)
     return res

@@ -3,8 +3,12 @@
 - covariance: the four covariance methods and the crop/resize -> image transform (plain numpy);
 - mc_dropout: shared-trunk MC dropout (prefix once, suffix t times) and the naive reference;
 - hetero: the heteroscedastic log-variance head's Gaussian NLL loss;
-- calibration: one covariance scale per method, fitted on a held-out split;
+- passes: the t passes of one input decoded to arrays, and their uncalibrated covariances;
+- calibration: one covariance scale per method, fitted on a held-out split (on passes' arrays);
 - predict: predict_keypoints, the numerical core of the predict op.
+
+Modules here import their siblings by name (from .covariance import ...), never this package (from . import
+...), so that this file's imports make no cycle.
 """
 
 from .calibration import Calibration, fit_calibration

@@ -26,7 +26,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import covariance as C
+from keyloc.decode import binned_scale  # noqa: F401  (the scale rule, kept importable here)
+
+from .covariance import METHODS
 
 TARGET_S = 1.0
 REPORT_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
@@ -97,7 +99,7 @@ class Calibration:
 
     def __post_init__(self) -> None:
         for m, k in self.scales.items():
-            if m not in C.METHODS:
+            if m not in METHODS:
                 raise ValueError(f"unknown covariance method {m!r} in calibration")
             if not (isinstance(k, int | float) and math.isfinite(k) and k > 0):
                 raise ValueError(f"calibration scale for {m!r} must be finite and > 0, got {k!r}")
@@ -167,9 +169,9 @@ def fit_calibration(
     visible keypoints count. methods: default all four, "heteroscedastic" only when the model has a logvar head.
     Each frame uses generator seed ``seed + frame index``.
     """
-    from .predict import _spec, raw_covariances, run_passes
+    from .passes import heatmap_spec, raw_covariances, run_passes
 
-    spec = _spec(heatmap_cfg)
+    spec = heatmap_spec(heatmap_cfg)
     arrays, gts, vis = [], [], []
     for i, (x, uv_gt, visible) in enumerate(frames):
         arrays.append(run_passes(model, x, spec, t, seed + i, chunk, bf16))
@@ -180,7 +182,7 @@ def fit_calibration(
     err = np.concatenate([a.uv[v] - g[v] for a, g, v in zip(arrays, gts, vis)])
     obs_var = observation_variance(err)
     if methods is None:
-        methods = [m for m in C.METHODS if m != "heteroscedastic" or arrays[0].sigma2 is not None]
+        methods = [m for m in METHODS if m != "heteroscedastic" or arrays[0].sigma2 is not None]
     covs = {
         m: np.concatenate([raw_covariances(a, m, obs_var)[v] for a, v in zip(arrays, vis)]) for m in methods
     }
@@ -218,7 +220,7 @@ def fit_binned_scales(d2: np.ndarray, score: np.ndarray, n_bins: int = 4, min_co
     fit_scale does, so that coverage at s = 1 is ideal within every bin: {"edges": [n_bins - 1 inner edges],
     "scales": [n_bins]}. A network's score (its peak probability mass) tells a sharp, visible keypoint from a
     diffuse, occluded one, so one global scale is too wide for the first and too narrow for the second; a bin
-    with fewer than min_count keypoints takes the global scale."""
+    with fewer than min_count keypoints takes the global scale. keyloc.decode.binned_scale applies the result."""
     d2 = np.asarray(d2, np.float64)
     score = np.asarray(score, np.float64)
     k_all = fit_scale(d2)
@@ -226,8 +228,3 @@ def fit_binned_scales(d2: np.ndarray, score: np.ndarray, n_bins: int = 4, min_co
     bins = np.digitize(score, edges)
     scales = [fit_scale(d2[bins == b]) if (bins == b).sum() >= min_count else k_all for b in range(n_bins)]
     return {"edges": [float(e) for e in edges], "scales": [float(s) for s in scales], "global": k_all}
-
-
-def binned_scale(score: np.ndarray, bins: dict) -> np.ndarray:
-    """The per-keypoint covariance scale of fit_binned_scales' result for these scores."""
-    return np.asarray(bins["scales"], np.float64)[np.digitize(np.asarray(score, np.float64), bins["edges"])]

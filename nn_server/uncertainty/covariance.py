@@ -13,6 +13,7 @@ Methods:
 - ``explicit``: PK-ROKED Eq. 2, sample covariance of the t decoded locations + tau_obs**-1 * I.
 - ``heteroscedastic``: sample covariance + the mean predicted aleatoric variance sigma**2 * I (Kendall & Gal 2017).
 - ``to_image_frame``: the one function that maps a location and covariance from a crop/resize to the image.
+- ``softmax_mixture`` (keyloc.decode): the mixture of the t spatial softmaxes of a softmax-trained network.
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ import math
 
 import numpy as np
 from scipy import ndimage
+
+# the stride floor and the softmax mixture are the core package's (keyloc/decode.py), kept importable here
+from keyloc.decode import quantisation_floor, softmax_mixture  # noqa: F401
 
 METHODS = ("moments", "moments_paper", "explicit", "heteroscedastic")
 DEFAULT_TAU = 0.05
@@ -50,11 +54,6 @@ def binarised_factor(tau: float) -> float:
     if not 0.0 < tau < 1.0:
         raise ValueError(f"tau must lie in (0, 1), got {tau}")
     return -2.0 * math.log(tau) / 4.0
-
-
-def quantisation_floor(stride: int) -> np.ndarray:
-    """(s**2/12) * I in px**2: the variance of a location known only to the nearest cell of a stride-s grid."""
-    return np.eye(2) * (float(stride) ** 2 / 12.0)
 
 
 def _region(belief: np.ndarray, uv_cell: np.ndarray, tau: float) -> np.ndarray:
@@ -218,38 +217,3 @@ def to_crop_frame(
     uv = (np.asarray(uv_img, dtype=np.float64) - off + 0.5) * s - 0.5
     cov = np.asarray(cov_img, dtype=np.float64) * np.outer(s, s)
     return uv, cov
-
-
-def softmax_mixture(logits: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mean (cells) and covariance (input px**2) of the mixture of the t spatial softmaxes of a keypoint.
-
-    logits [t, K, h, w] from a network trained with a spatial softmax (the "ce_l1" loss). Pass i's distribution
-    p_i = softmax(logits_i) over the cell centres has mean mu_i and covariance S_i; the mixture of the t passes
-    (MC dropout's predictive distribution) has mean mu = mean_i mu_i and covariance
-        Sigma = mean_i S_i + mean_i (mu_i - mu)(mu_i - mu)^T          (law of total variance),
-    returned as s**2 Sigma + (s**2 / 12) I in input px**2 (the floor: a location known to the nearest cell).
-    Returns (mu [K, 2] cells, Sigma [K, 2, 2] px**2).
-    """
-    z = np.asarray(logits, np.float64)
-    t, k, h, w = z.shape
-    z = z.reshape(t, k, -1)
-    z = z - z.max(axis=-1, keepdims=True)
-    p = np.exp(z)
-    p /= p.sum(axis=-1, keepdims=True)
-    p = p.reshape(t, k, h, w)
-    px = p.sum(axis=2)  # [t, K, w]
-    py = p.sum(axis=3)  # [t, K, h]
-    xs = np.arange(w, dtype=np.float64)
-    ys = np.arange(h, dtype=np.float64)
-    mx = px @ xs
-    my = py @ ys
-    exx = px @ (xs * xs) - mx * mx
-    eyy = py @ (ys * ys) - my * my
-    exy = np.einsum("tkhw,h,w->tk", p, ys, xs) - mx * my
-    mu_i = np.stack([mx, my], axis=-1)  # [t, K, 2]
-    mu = mu_i.mean(axis=0)
-    within = np.stack([np.stack([exx, exy], -1), np.stack([exy, eyy], -1)], -2).mean(axis=0)
-    d = mu_i - mu[None]
-    between = np.einsum("tki,tkj->kij", d, d) / t
-    cov = (within + between) * float(stride) ** 2 + quantisation_floor(stride)[None]
-    return mu, cov

@@ -1,4 +1,5 @@
-"""MC-dropout keypoint prediction with covariances (the ``predict`` op's numerical core).
+"""MC-dropout keypoint prediction with covariances (the ``predict`` op's numerical core; the passes and the
+uncalibrated covariances are nn_server.uncertainty.passes', which calibration shares).
 
 For t passes with dropout active and batch-norm frozen (nn_server.uncertainty.mc_dropout), each pass's final
 heatmaps are decoded (nn_server.heatmaps.decode, DARK) to input pixels. Per keypoint:
@@ -13,7 +14,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -21,38 +21,12 @@ from torch import nn
 
 from nn_server import heatmaps as hm
 
-from . import covariance as C
 from .calibration import Calibration
-from .hetero import sample_at
-from .mc_dropout import deterministic_forward, mc_forward, mc_modules
+from .covariance import DEFAULT_TAU, METHODS, PAPER_TAU, to_image_frame
+from .mc_dropout import mc_modules
+from .passes import DEFAULT_T, PassArrays, heatmap_spec, raw_covariances, run_passes  # noqa: F401  (re-exported)
 
-DEFAULT_T = 20
 DEFAULT_VISIBLE_THRESHOLD = 0.3
-
-
-@dataclass
-class PassArrays:
-    """What the t passes produced for one image, in the network input frame (input px unless noted)."""
-
-    samples_uv: np.ndarray  # [t, K, 2] decoded locations, px
-    belief: np.ndarray  # [K, h, w] float32, mean of the t heatmaps clipped at 0
-    sigma2: np.ndarray | None  # [t, K] exp(logvar) read at each pass's decoded location, px**2
-    stride: int
-    input_hw: tuple[int, int]
-
-    @property
-    def uv(self) -> np.ndarray:
-        return self.samples_uv.mean(axis=0)
-
-    @property
-    def score(self) -> np.ndarray:
-        return self.belief.reshape(self.belief.shape[0], -1).max(axis=1).astype(np.float64)
-
-
-def _spec(heatmap_cfg: hm.HeatmapSpec | dict) -> hm.HeatmapSpec:
-    if isinstance(heatmap_cfg, hm.HeatmapSpec):
-        return heatmap_cfg
-    return hm.HeatmapSpec.from_dict(dict(heatmap_cfg))
 
 
 def as_input_tensor(image: np.ndarray | torch.Tensor, model: nn.Module) -> torch.Tensor:
@@ -68,63 +42,6 @@ def as_input_tensor(image: np.ndarray | torch.Tensor, model: nn.Module) -> torch
     if a.ndim != 3 or a.dtype != np.uint8:
         raise ValueError(f"numpy image must be uint8 HxWxC, got {a.dtype} {a.shape}")
     return torch.from_numpy(a).permute(2, 0, 1)[None].to(device=dev, dtype=torch.float32) / 255.0
-
-
-def run_passes(
-    model: nn.Module,
-    x: torch.Tensor,
-    spec: hm.HeatmapSpec,
-    t: int = DEFAULT_T,
-    seed: int = 0,
-    chunk: int = 1,
-    bf16: bool = False,
-) -> PassArrays:
-    """t MC passes (t = 1: deterministic) on x [1, C, H, W], decoded to PassArrays."""
-    out = (
-        deterministic_forward(model, x, bf16=bf16)
-        if t == 1
-        else mc_forward(model, x, t, seed, chunk, bf16=bf16)
-    )
-    heat = out.heatmaps[:, 0]  # [t, K, h, w]
-    samples, _ = hm.decode(heat, spec.stride, spec.decoder)
-    belief = heat.clamp_min(0.0).mean(0).cpu().numpy().astype(np.float32)
-    sigma2 = None
-    if out.logvar is not None:
-        cells = torch.from_numpy(hm.image_to_heatmap(samples, spec.stride)).to(out.logvar)
-        sigma2 = torch.exp(sample_at(out.logvar[:, 0], cells)).double().cpu().numpy()
-    return PassArrays(samples, belief, sigma2, spec.stride, (int(x.shape[-2]), int(x.shape[-1])))
-
-
-def raw_covariances(arrays: PassArrays, method: str, obs_var_px2: float | None = None) -> np.ndarray:
-    """Uncalibrated covariances [K, 2, 2] (input px**2, network input frame) by ``method``.
-
-    A keypoint with an all-zero belief map (no evidence) gets the variance of a location uniform over the input,
-    diag(W**2/12, H**2/12).
-    """
-    if method not in C.METHODS:
-        raise ValueError(f"method must be one of {C.METHODS}, got {method!r}")
-    k = arrays.samples_uv.shape[1]
-    h_in, w_in = arrays.input_hw
-    uninformative = np.diag([w_in**2 / 12.0, h_in**2 / 12.0])
-    covs = np.empty((k, 2, 2))
-    uv_cells = hm.image_to_heatmap(arrays.uv, arrays.stride)
-    for j in range(k):
-        if method == "moments":
-            c = C.moments(arrays.belief[j], uv_cells[j], arrays.stride)
-        elif method == "moments_paper":
-            c = C.moments_paper(arrays.belief[j], uv_cells[j], arrays.stride)
-        elif method == "explicit":
-            if obs_var_px2 is None:
-                raise ValueError(
-                    "method 'explicit' needs obs_var_px2 (tau_obs^-1) from the checkpoint's calibration"
-                )
-            c = C.explicit(arrays.samples_uv[:, j], obs_var_px2)
-        else:
-            if arrays.sigma2 is None:
-                raise ValueError("method 'heteroscedastic' needs a model with logvar_head=True")
-            c = C.heteroscedastic(arrays.samples_uv[:, j], arrays.sigma2[:, j])
-        covs[j] = uninformative if c is None else c
-    return covs
 
 
 def predict_keypoints(
@@ -162,11 +79,11 @@ def predict_keypoints(
     "scale", "tau", "t", "p", "seed", "chunk", "bf16", "units"}, "timing_ms": {"nn", "cov"}} plus "samples"
     (float64 [t, K, 2], image px) and "belief" (float32 [K, h, w], heatmap cells) as numpy arrays when asked for.
     """
-    if method not in C.METHODS:
-        raise ValueError(f"method must be one of {C.METHODS}, got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if t < 1:
         raise ValueError(f"t must be >= 1, got {t}")
-    spec = _spec(heatmap_cfg)
+    spec = heatmap_spec(heatmap_cfg)
     cal = Calibration.from_dict(calibration) if isinstance(calibration, dict) else calibration
     x = preprocess(image) if (preprocess is not None and isinstance(image, np.ndarray)) else None
     x = as_input_tensor(image if x is None else x, model)
@@ -182,7 +99,7 @@ def predict_keypoints(
         scale = float(cal.scales[method])
         calibrated = True
     covs = covs * scale
-    uv_img, cov_img = C.to_image_frame(arrays.uv, covs, crop_scale, crop_offset)
+    uv_img, cov_img = to_image_frame(arrays.uv, covs, crop_scale, crop_offset)
     t2 = time.perf_counter()
 
     k = uv_img.shape[0]
@@ -207,9 +124,7 @@ def predict_keypoints(
             "method": method,
             "calibrated": calibrated,
             "scale": scale,
-            "tau": C.DEFAULT_TAU
-            if method == "moments"
-            else (C.PAPER_TAU if method == "moments_paper" else None),
+            "tau": DEFAULT_TAU if method == "moments" else (PAPER_TAU if method == "moments_paper" else None),
             "t": int(t),
             "p": float(mods[0].p) if (mods and t > 1) else 0.0,
             "seed": int(generator_seed),
@@ -220,7 +135,7 @@ def predict_keypoints(
         "timing_ms": {"nn": 1e3 * (t1 - t0), "cov": 1e3 * (t2 - t1)},
     }
     if return_samples:
-        result["samples"] = C.to_image_frame(
+        result["samples"] = to_image_frame(
             arrays.samples_uv, np.zeros((t, k, 2, 2)), crop_scale, crop_offset
         )[0]
     if return_belief:
