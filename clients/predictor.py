@@ -46,6 +46,7 @@ from keyloc.convert.estimate import (  # noqa: F401 (re-exported: the names call
     pose_statistics,
 )
 from keyloc.convert.estimate import failed_pose as _failed_pose
+from keyloc.keypoints import ModelKeypoints, load_model_keypoints
 from protocol.client import Client, RemoteError
 from protocol.service import Image
 
@@ -55,32 +56,9 @@ DEFAULT_MIN_SCORE = 0.1
 # ---------------------------------------------------------------------------------------------- keypoint set
 
 
-@dataclass
-class KeypointSet:
-    """A `keyloc.keypoints` v1 file: names and model-frame xyz (m), the set's sha256 and its mesh."""
-
-    names: list[str]
-    xyz: np.ndarray  # [K, 3] metres
-    sha256: str | None
-    mesh_path: Path | None
-    scale_to_m: float
-    path: Path | None = None
-
-
-def load_keypoint_set(path: str | Path) -> KeypointSet:
-    """Read a keypoint-set file with the Generate flow's reader (keyloc/keypoints.py: format,
-    version, units and the canonical sha256 are checked). A relative mesh path is resolved against the current
-    folder first, then the file's folder. Raises ValueError (KeypointFileError) on a bad file."""
-    from keyloc.keypoints import load_keypoints
-
-    path = Path(path)
-    ks = load_keypoints(path)
-    mesh_path = None
-    if ks.mesh.path:
-        mesh_path = Path(ks.mesh.path)
-        if not mesh_path.is_absolute() and not mesh_path.exists():
-            mesh_path = path.parent / mesh_path
-    return KeypointSet(ks.names, ks.xyz, ks.sha256, mesh_path, float(ks.mesh.scale_to_m), path)
+# the keypoint set of image -> pose (keyloc/keypoints.py); the names callers of the Predictor use
+KeypointSet = ModelKeypoints
+load_keypoint_set = load_model_keypoints
 
 
 # ---------------------------------------------------------------------------------------------- priors

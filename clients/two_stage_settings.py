@@ -10,9 +10,8 @@ frame: the estimate and its ground truth) and
 4. fits the pose confidence (keyloc/convert/confidence.py) on the same records, their covariances
    rescaled to the new calibration (the poses and inliers do not depend on the covariances: RANSAC, EPnP and
    LM are unweighted), poses labelled correct when ADD < 0.1 d, and stores it as calibration["pose_confidence"].
-   It needs the Predictor's estimates (inliers, localiser score, the applied covariance scale); the in-process
-   estimates of `keyloc train --pool` lack them, and their models are fitted with `keyloc evaluate
-   --fit-confidence` on the validation set instead.
+   It needs the estimates of keyloc/convert/estimate.py (inliers, localiser score, the applied covariance
+   scale), which the Predictor and the in-process estimates of `keyloc train --pool` both give.
 `keyloc demo` predicts through the services; `keyloc train --pool --validation DIR` in-process.
 """
 
@@ -22,7 +21,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-DECODERS = ("dark", "local")
+from keyloc.decode import DECODERS as ALL_DECODERS
+
+# The candidates validation compares: softargmax, the expectation over the whole map, is pulled towards the
+# crop's centre by the background's mass, so it is kept for the thesis's networks only.
+DECODERS = tuple(d for d in ALL_DECODERS if d != "softargmax")
 
 
 def dataset_records(dataset_dir, estimate: Callable) -> list[dict]:

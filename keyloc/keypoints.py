@@ -238,3 +238,30 @@ def save_keypoints(ks: KeypointSet, path: str | Path) -> Path:
     tmp.write_text(json.dumps(ks.to_json(), indent=1) + "\n")
     os.replace(tmp, path)
     return path
+
+
+@dataclass
+class ModelKeypoints:
+    """What image -> pose needs of a keypoint set: names, model-frame xyz (m), the set's sha256 (None where the
+    set has none, e.g. a robot's), the mesh it was made on (resolved path) and the file it came from."""
+
+    names: list[str]
+    xyz: np.ndarray  # [K, 3] metres
+    sha256: str | None
+    mesh_path: Path | None = None
+    scale_to_m: float = 1.0
+    path: Path | None = None
+
+
+def load_model_keypoints(path: str | Path) -> ModelKeypoints:
+    """A keypoint-set file read with load_keypoints (format, version, units and the canonical sha256 checked),
+    as ModelKeypoints. A relative mesh path is resolved against the current folder first, then the file's
+    folder. Raises KeypointFileError (a ValueError) on a bad file."""
+    path = Path(path)
+    ks = load_keypoints(path)
+    mesh_path = None
+    if ks.mesh.path:
+        mesh_path = Path(ks.mesh.path)
+        if not mesh_path.is_absolute() and not mesh_path.exists():
+            mesh_path = path.parent / mesh_path
+    return ModelKeypoints(ks.names, ks.xyz, ks.sha256, mesh_path, float(ks.mesh.scale_to_m), path)

@@ -35,13 +35,18 @@ class Vis(IntEnum):
 VIS_NAMES = {int(v): v.name.lower().replace("_", "-") for v in Vis}
 
 
+def in_pixel_range(x: np.ndarray, n: int, margin_px: float = 0.0) -> np.ndarray:
+    """Whether pixel-centre coordinates x lie within n pixels along one axis: -0.5 - margin <= x < n - 0.5 +
+    margin. NaN is outside."""
+    x = np.asarray(x, dtype=np.float64)
+    return (x >= -0.5 - margin_px) & (x < n - 0.5 + margin_px)
+
+
 def on_image(uv: np.ndarray, width: int, height: int, margin_px: float = 0.0) -> np.ndarray:
-    """Whether pixel-centre coordinates uv [..., 2] lie on a width x height image (module doc):
-    -0.5 - margin <= u < W - 0.5 + margin and the same for v with H. NaN is off the image."""
+    """Whether pixel-centre coordinates uv [..., 2] lie on a width x height image (module doc): u within
+    `width` pixels and v within `height` (in_pixel_range). NaN is off the image."""
     uv = np.asarray(uv, dtype=np.float64)
-    u, v = uv[..., 0], uv[..., 1]
-    lo = -0.5 - margin_px
-    return (u >= lo) & (u < width - 0.5 + margin_px) & (v >= lo) & (v < height - 0.5 + margin_px)
+    return in_pixel_range(uv[..., 0], width, margin_px) & in_pixel_range(uv[..., 1], height, margin_px)
 
 
 def intrinsics(fx: float, fy: float, cx: float, cy: float, skew: float = 0.0) -> np.ndarray:

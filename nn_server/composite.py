@@ -30,9 +30,10 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from . import augment as G
+from keyloc.affine import crop_affine_for_box, crop_side  # noqa: F401  (kept importable here)
+from keyloc.pixels import Vis, in_pixel_range, on_image
 
-VIS_OUTSIDE, VIS_OCCLUDED, VIS_SELF_OCCLUDED, VIS_VISIBLE = 0, 1, 2, 3
+from . import augment as G
 
 
 @dataclass(frozen=True)
@@ -96,35 +97,7 @@ class Composite:
 
 
 # ------------------------------------------------------------------------------------------------ geometry
-
-
-def crop_side(box: np.ndarray, side_scale: float) -> float:
-    """Side of the square crop around a box (x_min, y_min, x_max, y_max, pixel centres): side_scale times its
-    larger pixel extent (x_max - x_min + 1)."""
-    return float(side_scale * max(box[2] - box[0] + 1.0, box[3] - box[1] + 1.0, 2.0))
-
-
-def crop_affine_for_box(
-    box: np.ndarray,
-    out_hw: tuple[int, int],
-    side_scale: float = 1.25,
-    rng: np.random.Generator | None = None,
-    scale_jitter: tuple[float, float] = (1.0, 1.0),
-    shift_jitter: float = 0.0,
-) -> np.ndarray:
-    """A from full-image px to the square crop of side crop_side(box) about the box centre (the keypoint stage's
-    input rule). With rng: side times a log-uniform factor in scale_jitter, centre shifted by up to
-    shift_jitter of the side in x and y (an imperfect localiser)."""
-    box = np.asarray(box, np.float64)
-    c = np.array([(box[0] + box[2]) / 2.0, (box[1] + box[3]) / 2.0])
-    side = crop_side(box, side_scale)
-    if rng is not None:
-        lo, hi = scale_jitter
-        if hi > lo:
-            side *= math.exp(rng.uniform(math.log(lo), math.log(hi)))
-        if shift_jitter > 0:
-            c = c + rng.uniform(-shift_jitter, shift_jitter, size=2) * side
-    return G.crop_affine(c, np.array([side, side]), out_hw)
+# The crop rule (crop_side, crop_affine_for_box) is the core package's: keyloc/affine.py.
 
 
 def shift_affine(A: np.ndarray, origin: tuple[int, int]) -> np.ndarray:
@@ -137,7 +110,7 @@ def shift_affine(A: np.ndarray, origin: tuple[int, int]) -> np.ndarray:
 
 def inside_out(uv: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
     h, w = out_hw
-    return (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    return on_image(uv, w, h)
 
 
 def image_region_mask(
@@ -150,8 +123,8 @@ def image_region_mask(
     sx, sy = A[0, 0], A[1, 1]
     u = (np.arange(w) - A[0, 2]) / sx
     v = (np.arange(h) - A[1, 2]) / sy
-    cu = (u >= -0.5) & (u < W - 0.5)
-    cv_ = (v >= -0.5) & (v < H - 0.5)
+    cu = in_pixel_range(u, W)
+    cv_ = in_pixel_range(v, H)
     if cu.all() and cv_.all():
         return None
     return cv_[:, None] & cu[None, :]
@@ -410,12 +383,12 @@ def composite(
         iu = np.clip(np.floor(uv[:, 0] + 0.5).astype(int), 0, w - 1)
         iv = np.clip(np.floor(uv[:, 1] + 0.5).astype(int), 0, h - 1)
         covered = occ[iv, iu] & inside_out(uv, out_hw)
-        vis[(vis == VIS_VISIBLE) & covered] = VIS_OCCLUDED
+        vis[(vis == Vis.VISIBLE) & covered] = Vis.OCCLUDED
 
     if effects:
         img = camera_effects(img, rng, cfg, backdrops)
     inside = image_region_mask(A, view.image_size, out_hw)
     if inside is not None:
         img[~inside] = 0  # after the camera effects: a crop's padding beyond the image border is exactly 0
-    vis[~inside_out(uv, out_hw)] = VIS_OUTSIDE
+    vis[~inside_out(uv, out_hw)] = Vis.OUTSIDE
     return Composite(image=img, uv=uv, vis=vis, A=np.asarray(A, np.float64), box=box, occluder=occ)

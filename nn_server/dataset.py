@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from keyloc.keypoints import ModelKeypoints
 from keyloc.pixels import Vis, on_image
 
 from .trainer import Sample
@@ -44,14 +45,7 @@ class SampleRef:
     frame_id: str
 
 
-@dataclass
-class KeypointSet:
-    names: list[str]
-    xyz: np.ndarray  # [K, 3] metres
-    sha256: str
-
-
-def read_keypoint_set(path: str | Path) -> KeypointSet:
+def read_keypoint_set(path: str | Path) -> ModelKeypoints:
     """names, xyz and sha256 of a keyloc.keypoints file; ValueError (one line) when it cannot be read."""
     try:
         d = json.loads(Path(path).read_text())
@@ -67,7 +61,7 @@ def read_keypoint_set(path: str | Path) -> KeypointSet:
         xyz = np.asarray([k["xyz"] for k in kps], dtype=np.float64).reshape(len(kps), 3)
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: malformed keypoints list ({type(e).__name__}: {e})") from None
-    return KeypointSet(names, xyz, str(d.get("sha256", "")))
+    return ModelKeypoints(names, xyz, str(d.get("sha256", "")))
 
 
 class KeypointSetMismatch(ValueError):
@@ -75,7 +69,7 @@ class KeypointSetMismatch(ValueError):
 
 
 def check_keypoint_set(
-    kset: KeypointSet, path: str | Path, ds: Dataset, obj_id: int, n_uv: int | None
+    kset: ModelKeypoints, path: str | Path, ds: Dataset, obj_id: int, n_uv: int | None
 ) -> None:
     """Refuse a given keypoint set that the dataset `ds` was not made with.
 
@@ -133,7 +127,7 @@ def index_dataset(
     obj_id: int | None = None,
     keypoints: str | Path | None = None,
     one_per_image: bool = True,
-) -> tuple[list[SampleRef], KeypointSet | None, int]:
+) -> tuple[list[SampleRef], ModelKeypoints | None, int]:
     """(sample refs, keypoint set or None, obj_id) for every annotated instance of one object."""
     from keyloc.formats.bop_reader import Dataset
 

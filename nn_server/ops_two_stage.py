@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from keyloc.decode import DECODERS
 from protocol import validate as V
 from protocol.errors import OpError
 
@@ -325,7 +326,7 @@ def handle_predict(args: dict, buffers: dict) -> tuple[dict, dict]:
         raise _bad("keypoints_sha256", f"the model was trained for keypoint set {m.keypoints_sha256}")
     t = V.get_int(args, "t", 20, lo=1, hi=256)
     seed = V.get_int(args, "seed", 0, lo=0)
-    decoder = V.get_str(args, "decoder", m.config.decoder, choices=("dark", "local", "softargmax"))
+    decoder = V.get_str(args, "decoder", m.config.decoder, choices=DECODERS)
     calibrated = V.get_bool(args, "calibrated", True)
     t0 = time.perf_counter()
     with m.kp.lock, m.loc.lock:

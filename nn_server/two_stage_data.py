@@ -19,19 +19,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from keyloc.decode import DECODERS
+from keyloc.pixels import strict_dataclass
+
 from . import augment as G
 from . import composite as CP
-
-
-def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-
-
-DECODERS = ("dark", "local", "softargmax")
-
-
-def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
 @dataclass(frozen=True)
@@ -74,11 +66,7 @@ class TwoStageConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> TwoStageConfig:
-        d = dict(d or {})
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown TwoStageConfig fields {sorted(unknown)}")
-        return cls(**_tuples(d))
+        return strict_dataclass(cls, d)
 
 
 DEFAULT_KEYPOINT_TRAIN = {
