@@ -258,43 +258,9 @@ def solve_pnp(
     covariances [N,2,2]; when given, cov6 is the propagated pose covariance (refine.pose_covariance), else
     cov6 comes from the residual variance (None with fewer than 4 inliers).
     """
-    xyz = np.ascontiguousarray(np.asarray(xyz_model, dtype=np.float64).reshape(-1, 3))
-    uv = np.ascontiguousarray(np.asarray(uv, dtype=np.float64).reshape(-1, 2))
-    K = np.asarray(K, dtype=np.float64)
-    if method not in METHODS:
-        raise PnPError("bad_request", f"unknown PnP method {method!r}; one of {list(METHODS)}", "method")
-    if refine not in REFINES:
-        raise PnPError("bad_request", f"refine must be one of {list(REFINES)}, got {refine!r}", "refine")
-    if xyz.shape[0] != uv.shape[0]:
-        raise PnPError("bad_request", f"xyz has {xyz.shape[0]} points but uv has {uv.shape[0]}", "uv")
-    if K.shape != (3, 3):
-        raise PnPError("bad_request", "K must be 3x3", "K")
-    if cov is not None:
-        cov = np.asarray(cov, dtype=np.float64).reshape(-1, 2, 2)
-        if cov.shape[0] != xyz.shape[0]:
-            raise PnPError("bad_request", f"cov has {cov.shape[0]} entries for {xyz.shape[0]} points", "cov")
-        try:
-            _refine.whitening_factors(cov)
-        except ValueError as e:
-            raise PnPError("bad_request", str(e), "cov") from None
-    if refine == "weighted" and cov is None:
-        raise PnPError("bad_request", "refine 'weighted' needs per-point covariances", "cov")
-    if not (np.all(np.isfinite(xyz)) and np.all(np.isfinite(uv))):
-        raise PnPError("bad_request", "points must be finite", "uv")
+    xyz, uv, K, cov = _checked_inputs(xyz_model, uv, K, method, ransac, refine, cov)
     d = _dist(dist)
-
     n = xyz.shape[0]
-    coplanar = n >= 3 and is_coplanar(xyz)
-    need = min_keypoints(method, coplanar=coplanar, ransac=ransac)
-    if n < need:
-        raise _not_enough(method, n, need, coplanar)
-    if method in ("p3p", "ap3p") and not ransac and n != 4:
-        raise PnPError(
-            "bad_request", f"{method} takes exactly 4 points without RANSAC, got {n}; set ransac", "method"
-        )
-    if method == "ippe" and not coplanar:
-        raise PnPError("bad_request", "ippe needs coplanar model points", "method")
-
     notes = [_ALIASES[method]] if method in _ALIASES else []
     base = "epnp" if method in _ALIASES else method
     ran = ("ransac+" if ransac else "") + base
@@ -312,21 +278,9 @@ def solve_pnp(
         return fail
     if not ok or rvec is None or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
         return fail
-    R, t = _rt(rvec, tvec)
-
-    if refine == "lm":
-        rv, tv = cv2.solvePnPRefineLM(
-            xyz[inl], uv[inl], K, d, rvec.reshape(3, 1).copy(), tvec.reshape(3, 1).copy()
-        )
-        R, t = _rt(rv, tv)
-        ran += "+lm"
-    elif refine == "weighted":
-        res = _refine.refine_weighted(xyz[inl], uv[inl], K, cov[inl], R, t, dist=dist)
-        R, t = res.R, res.t
-        ran += "+weighted"
-        if not res.converged:
-            notes.append("weighted refinement stopped at max_nfev")
-
+    R, t, ran = _refined(
+        xyz[inl], uv[inl], K, d, dist, rvec, tvec, refine, None if cov is None else cov[inl], ran, notes
+    )
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         return fail
     z = xyz[inl] @ R[2] + t[2]
@@ -356,3 +310,59 @@ def solve_pnp(
         notes=notes,
         residuals_px=err,
     )
+
+
+def _checked_inputs(xyz_model, uv, K, method: str, ransac: bool, refine: str | None, cov):
+    """(xyz [N, 3], uv [N, 2], K, cov [N, 2, 2] or None) as float64, or PnPError naming the field at fault:
+    shapes, finiteness, covariances that cannot be whitened, and each method's minimum point count."""
+    xyz = np.ascontiguousarray(np.asarray(xyz_model, dtype=np.float64).reshape(-1, 3))
+    uv = np.ascontiguousarray(np.asarray(uv, dtype=np.float64).reshape(-1, 2))
+    K = np.asarray(K, dtype=np.float64)
+    if method not in METHODS:
+        raise PnPError("bad_request", f"unknown PnP method {method!r}; one of {list(METHODS)}", "method")
+    if refine not in REFINES:
+        raise PnPError("bad_request", f"refine must be one of {list(REFINES)}, got {refine!r}", "refine")
+    if xyz.shape[0] != uv.shape[0]:
+        raise PnPError("bad_request", f"xyz has {xyz.shape[0]} points but uv has {uv.shape[0]}", "uv")
+    if K.shape != (3, 3):
+        raise PnPError("bad_request", "K must be 3x3", "K")
+    if cov is not None:
+        cov = np.asarray(cov, dtype=np.float64).reshape(-1, 2, 2)
+        if cov.shape[0] != xyz.shape[0]:
+            raise PnPError("bad_request", f"cov has {cov.shape[0]} entries for {xyz.shape[0]} points", "cov")
+        try:
+            _refine.whitening_factors(cov)
+        except ValueError as e:
+            raise PnPError("bad_request", str(e), "cov") from None
+    if refine == "weighted" and cov is None:
+        raise PnPError("bad_request", "refine 'weighted' needs per-point covariances", "cov")
+    if not (np.all(np.isfinite(xyz)) and np.all(np.isfinite(uv))):
+        raise PnPError("bad_request", "points must be finite", "uv")
+    n = xyz.shape[0]
+    coplanar = n >= 3 and is_coplanar(xyz)
+    need = min_keypoints(method, coplanar=coplanar, ransac=ransac)
+    if n < need:
+        raise _not_enough(method, n, need, coplanar)
+    if method in ("p3p", "ap3p") and not ransac and n != 4:
+        raise PnPError(
+            "bad_request", f"{method} takes exactly 4 points without RANSAC, got {n}; set ransac", "method"
+        )
+    if method == "ippe" and not coplanar:
+        raise PnPError("bad_request", "ippe needs coplanar model points", "method")
+    return xyz, uv, K, cov
+
+
+def _refined(xyz, uv, K, d, dist, rvec, tvec, refine: str | None, cov, ran: str, notes: list[str]):
+    """(R, t, method string) after the refinement `refine` of the pose (rvec, tvec) on the inliers."""
+    R, t = _rt(rvec, tvec)
+    if refine == "lm":
+        rv, tv = cv2.solvePnPRefineLM(xyz, uv, K, d, rvec.reshape(3, 1).copy(), tvec.reshape(3, 1).copy())
+        R, t = _rt(rv, tv)
+        ran += "+lm"
+    elif refine == "weighted":
+        res = _refine.refine_weighted(xyz, uv, K, cov, R, t, dist=dist)
+        R, t = res.R, res.t
+        ran += "+weighted"
+        if not res.converged:
+            notes.append("weighted refinement stopped at max_nfev")
+    return R, t, ran
