@@ -44,6 +44,25 @@ def as_input_tensor(image: np.ndarray | torch.Tensor, model: nn.Module) -> torch
     return torch.from_numpy(a).permute(2, 0, 1)[None].to(device=dev, dtype=torch.float32) / 255.0
 
 
+def _keypoint_list(
+    uv: np.ndarray, cov: np.ndarray, score: np.ndarray, names: Sequence[str] | None, visible_threshold: float
+) -> list[dict]:
+    """The reply's keypoints: name, uv, cov (image px, px²), score and visible_pred (score >= threshold)."""
+    k = uv.shape[0]
+    if names is not None and len(names) != k:
+        raise ValueError(f"names has {len(names)} entries for {k} keypoints")
+    return [
+        {
+            "name": names[j] if names is not None else f"kp{j:02d}",
+            "uv": [float(uv[j, 0]), float(uv[j, 1])],
+            "cov": cov[j].tolist(),
+            "score": float(score[j]),
+            "visible_pred": bool(score[j] >= visible_threshold),
+        }
+        for j in range(k)
+    ]
+
+
 def predict_keypoints(
     model: nn.Module,
     image: np.ndarray | torch.Tensor,
@@ -103,23 +122,9 @@ def predict_keypoints(
     t2 = time.perf_counter()
 
     k = uv_img.shape[0]
-    if names is not None and len(names) != k:
-        raise ValueError(f"names has {len(names)} entries for {k} keypoints")
-    score = arrays.score
-    kps = []
-    for j in range(k):
-        kps.append(
-            {
-                "name": names[j] if names is not None else f"kp{j:02d}",
-                "uv": [float(uv_img[j, 0]), float(uv_img[j, 1])],
-                "cov": cov_img[j].tolist(),
-                "score": float(score[j]),
-                "visible_pred": bool(score[j] >= visible_threshold),
-            }
-        )
     mods = mc_modules(model)
     result: dict = {
-        "keypoints": kps,
+        "keypoints": _keypoint_list(uv_img, cov_img, arrays.score, names, visible_threshold),
         "covariance": {
             "method": method,
             "calibrated": calibrated,
