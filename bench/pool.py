@@ -13,11 +13,10 @@ Rounds alternate keyloc / baseline; each figure is the median of the per-round r
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
-from _common import emit, median_ratio
+from _common import bench_object, emit_rates, quick_mode
 
 from keyloc.render import gl
 
@@ -25,8 +24,7 @@ pyrender = gl.import_pyrender()
 
 from keyloc.assets import default_object_path  # noqa: E402
 from keyloc.control.pool import ViewRenderer, hull_vertices, view_window  # noqa: E402
-from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame  # noqa: E402
-from keyloc.mesh import load_mesh  # noqa: E402
+from keyloc.control.randomize import sample_frame  # noqa: E402
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -61,17 +59,9 @@ class Bare:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true")
-    a = ap.parse_args()
-    rounds, n = (1, 8) if a.quick else (7, 64)
-    lm = load_mesh(default_object_path(), "m")
-    cfg = for_mesh(
-        RandomizationConfig(width=640, height=480, fx=615.0, fy=615.0, cx=319.5, cy=239.5,
-                            distance_range_m=(0.25, 0.4), rotation_mode="upright"),
-        lm.mesh,
-    )  # fmt: skip
-    kp = np.asarray(lm.mesh.vertices, np.float64)[::14]
+    quick = quick_mode()
+    rounds, n = (1, 8) if quick else (7, 64)
+    lm, cfg, kp, ks = bench_object()
     vr = ViewRenderer(lm.mesh, kp, cfg, seed=0)
     hull = hull_vertices(lm.mesh)
     frames = []
@@ -93,13 +83,11 @@ def main() -> None:
             bare.view(*f)
         b_rate = n / (time.perf_counter() - t0)
         pairs.append((a_rate, b_rate))
-    emit(
+    emit_rates(
         "pool views: keyloc (render + GT ray cast + patch) vs bare pyrender, same windows",
-        round(float(np.median([p[0] for p in pairs])), 1),
-        round(float(np.median([p[1] for p in pairs])), 1),
+        pairs,
         "views/s",
         "ratio >= 0.9",
-        round(median_ratio(pairs), 3),
         f"demo object 640x480, windows {min(f[5] for f in frames)}-{max(f[5] for f in frames)} px, one thread",
         "bare pyrender, single-sample",
     )
@@ -116,16 +104,12 @@ def main() -> None:
         mesh_id = c.call("load_mesh", {"path": str(default_object_path()), "units": "m"}, timeout_s=120)[0][
             "mesh_id"
         ]
-        from keyloc.keypoints import Keypoint, KeypointSet, MeshRef
-
-        ks = KeypointSet(MeshRef(lm.path, lm.sha256, lm.scale_to_m),
-                         [Keypoint(f"kp{j}", [float(x) for x in p], None, "manual") for j, p in enumerate(kp)])  # fmt: skip
         args = {
             "mesh_id": mesh_id,
             "keypoints": json.loads(json.dumps(ks.to_json())),
             "config": cfg.to_json(),
         }
-        batch = 32 if not a.quick else 8
+        batch = 32 if not quick else 8
 
         def op_rate() -> float:
             t0 = time.perf_counter()
@@ -141,13 +125,11 @@ def main() -> None:
 
         op_rate()
         pairs = [(op_rate(), local_rate()) for _ in range(max(1, rounds // 2))]
-        emit(
+        emit_rates(
             "render_pool op (32 views per call, patches as buffers) vs the same renderer in-process",
-            round(float(np.median([p[0] for p in pairs])), 1),
-            round(float(np.median([p[1] for p in pairs])), 1),
+            pairs,
             "views/s",
             "report",
-            round(median_ratio(pairs), 3),
             "a real scene_server process on loopback",
             "keyloc ViewRenderer in-process",
         )

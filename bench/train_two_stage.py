@@ -13,12 +13,10 @@ Rounds alternate; the figure is the median of the per-round ratios.
 
 from __future__ import annotations
 
-import argparse
-import tempfile
 import time
 
 import numpy as np
-from _common import emit, median_ratio
+from _common import bench_pool_and_model, emit, median_ratio, one_thread, quick_mode
 
 from keyloc.render import gl
 
@@ -49,42 +47,15 @@ def mm_gflops(dtype, max_n: int = 2048, min_s: float = 0.3) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true")
-    a = ap.parse_args()
-    torch.set_num_threads(1)
-    import cv2
-
-    cv2.setNumThreads(1)
+    quick = quick_mode()
+    one_thread()
     from torch.utils.flop_counter import FlopCounterMode
 
-    from clients.stream import object_geometry
-    from keyloc.assets import default_object_path
-    from keyloc.control.pool import PoolSpec, ViewRenderer, pool_manifest
-    from keyloc.control.randomize import RandomizationConfig, for_mesh
-    from keyloc.formats.pool import write_manifest
-    from keyloc.keypoints import Keypoint, KeypointSet, MeshRef
-    from keyloc.mesh import load_mesh
     from nn_server import composite as CP
-    from nn_server.two_stage import ObjectGeometry, StageLoop, TwoStage, TwoStageConfig
-    from nn_server.view_training import PoolViews
+    from nn_server.two_stage import StageLoop
 
-    rounds, seconds, n_views = (1, 3.0, 64) if a.quick else (5, 30.0, 256)
-    lm = load_mesh(default_object_path(), "m")
-    cfg = for_mesh(RandomizationConfig(width=640, height=480, fx=615.0, fy=615.0, cx=319.5, cy=239.5,
-                                       distance_range_m=(0.25, 0.4), rotation_mode="upright"), lm.mesh)  # fmt: skip
-    kp = np.asarray(lm.mesh.vertices, np.float64)[::14]
-    ks = KeypointSet(MeshRef(lm.path, lm.sha256, lm.scale_to_m),
-                     [Keypoint(f"kp{j}", [float(x) for x in p], None, "manual") for j, p in enumerate(kp)])  # fmt: skip
-    tmp = tempfile.mkdtemp(prefix="keyloc_bench_train_")
-    write_manifest(tmp, pool_manifest(PoolSpec(lm.sha256, "m", ks.sha256, cfg.to_json(), 0), n_views, lm,
-                                      ks.to_json(), "bench"), ks.to_json())  # fmt: skip
-    vr = ViewRenderer(lm.mesh, kp, cfg, 0)
-    for s in range((n_views + 63) // 64):
-        vr.shard(tmp, s, n_views)
-    vr.close()
-    views = PoolViews(tmp)
-    model = TwoStage(TwoStageConfig(), ks.names, ks.sha256, kp, ObjectGeometry(**object_geometry(lm)))
+    rounds, seconds, n_views = (1, 3.0, 64) if quick else (5, 30.0, 256)
+    lm, cfg, kp, views, model = bench_pool_and_model(n_views, "keyloc_bench_train_")
     tr = model.kp
     bd = CP.Backdrops(None)
     rng = np.random.default_rng(0)
@@ -124,7 +95,7 @@ def main() -> None:
         waits.append(w)
     k_rate = float(np.median([p[0] for p in pairs]))
     gflops = 3 * gflop_fwd * 16 * k_rate
-    min_s = 0.05 if a.quick else 0.3
+    min_s = 0.05 if quick else 0.3
     peak32, peak16 = mm_gflops(torch.float32, min_s=min_s), mm_gflops(torch.bfloat16, min_s=min_s)
     emit(
         "two-stage trainer (keypoint StageLoop with compositing thread) vs bare PyTorch loop",

@@ -9,7 +9,6 @@ save) are confined to the folder the command started in; --out itself may lie an
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
 import signal
@@ -18,33 +17,24 @@ import threading
 import webbrowser
 from pathlib import Path
 
+from clients import args as cli
 from clients.annotate.server import make_server
 from clients.annotate.session import Session
 from clients.services import services
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "annotate",
-        help="web form: click keypoints on rendered views, raycast them to 3D, save a keypoint-set file",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "web form: click keypoints on rendered views, raycast them to 3D, save a keypoint-set file"
+    p = cli.add_command(subparsers, "annotate", summary, __doc__)
     p.add_argument("--mesh", required=True, help="CAD mesh (.obj/.ply/.glb/.gltf/.stl)")
-    p.add_argument(
-        "--out", required=True, help="keypoint-set file that Save writes (keyloc.keypoints v1 JSON)"
-    )
+    cli.add_out(p, "keypoint-set file that Save writes (keyloc.keypoints v1 JSON)")
     p.add_argument("--port", type=int, default=8765, help="HTTP port (default 8765; 0 picks a free one)")
     p.add_argument("--host", default="127.0.0.1", help="HTTP bind address (default 127.0.0.1, loopback only)")
-    p.add_argument("--scene", default=None, help="scene_server endpoint (default: start one on loopback)")
-    p.add_argument(
-        "--units", choices=("auto", "m", "mm"), default="auto", help="mesh file units (default auto)"
-    )
+    cli.add_endpoints(p, nn=False)
+    cli.add_units(p, "mesh file units (default auto)")
     p.add_argument("--no-browser", action="store_true", help="do not open a web browser")
-    p.add_argument(
-        "--force",
-        action="store_true",
-        help="accept a mesh whose size is implausible for its --units (1 mm - 20 m; almost always wrong units)",
+    cli.add_force(
+        p, "accept a mesh whose size is implausible for its --units (1 mm - 20 m; almost always wrong units)"
     )
     p.set_defaults(func=run)
 

@@ -13,20 +13,17 @@ Exit status: 0 on success, 1 on errors (one line naming the file).
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
+from clients import args as cli
+
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "export",
-        help="two-stage checkpoint -> ONNX graphs + keyloc_onnx.json (onnxruntime, no torch)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "two-stage checkpoint -> ONNX graphs + keyloc_onnx.json (onnxruntime, no torch)"
+    p = cli.add_command(subparsers, "export", summary, __doc__)
     p.add_argument("--model", required=True, help="two-stage checkpoint (keyloc.ckpt)")
-    p.add_argument("--out", required=True, help="export folder (created)")
+    cli.add_out(p, "export folder (created)")
     p.add_argument("--opset", type=int, default=None, help="ONNX opset (default 17)")
     p.add_argument("--no-check", action="store_true", help="skip the onnxruntime-vs-torch check")
     p.set_defaults(func=run)

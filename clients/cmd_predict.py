@@ -21,12 +21,13 @@ Exit status: 0 with a pose, 2 when no pose was found (too few usable keypoints o
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import sys
 import time
 from pathlib import Path
+
+from clients import args as cli
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 # --pnp, --ransac-px and --min-score default to the model's own (None here): a two-stage model's is
@@ -34,12 +35,8 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "predict",
-        help="image -> keypoints with covariances -> PnP pose with a 6x6 covariance",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "image -> keypoints with covariances -> PnP pose with a 6x6 covariance"
+    p = cli.add_command(subparsers, "predict", summary, __doc__)
     p.add_argument(
         "--model", required=True, help="checkpoint (keyloc.ckpt); with --runtime onnx an export folder"
     )
@@ -57,14 +54,9 @@ def add_parser(subparsers) -> None:
         help="camera file (keyloc JSON, BOP, ROS YAML, OpenCV XML/YAML); not needed for a BOP scene folder",
     )
     p.add_argument("--keypoints", required=True, help="keypoint-set file the model was trained on")
-    p.add_argument("--out", required=True, help="result JSON (a folder in batch mode)")
+    cli.add_out(p, "result JSON (a folder in batch mode)")
     p.add_argument("--prior", default=None, help="prior file: {type: pose|uv|joints, ...} (docs/formats.md)")
-    p.add_argument(
-        "--mc",
-        type=int,
-        default=None,
-        help="MC-dropout passes t (1 = deterministic; default 20, 1 for resnet_reg)",
-    )
+    cli.add_mc(p)
     p.add_argument(
         "--pnp",
         default=None,
@@ -83,12 +75,7 @@ def add_parser(subparsers) -> None:
         default=None,
         help="drop keypoints scoring below this (default 0 two-stage: RANSAC decides; else 0.1)",
     )
-    p.add_argument(
-        "--refine",
-        action="store_true",
-        default=None,
-        help="two-stage models: crop again at the box of the first pose and solve again (default: the model's)",
-    )
+    cli.add_refine(p)
     p.add_argument(
         "--cov-method", default=None, help="NN covariance method (moments, moments_paper, explicit, ...)"
     )
@@ -101,8 +88,7 @@ def add_parser(subparsers) -> None:
         help="how the image travels to the NN service (raw: fastest on loopback; png: lossless, smaller)",
     )
     p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
-    p.add_argument("--scene", default=None, help="scene_server endpoint (default: start one on loopback)")
-    p.add_argument("--nn", default=None, help="nn_server endpoint (default: start one on loopback)")
+    cli.add_endpoints(p)
     p.set_defaults(func=run)
 
 

@@ -14,27 +14,22 @@ whose translations are not in mm, stop with one line naming the file.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
+from clients import args as cli
+
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "score",
-        help="score a BOP'19 results CSV (any method) against a BOP dataset: AR, per-estimate errors, recalls",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    summary = (
+        "score a BOP'19 results CSV (any method) against a BOP dataset: AR, per-estimate errors, recalls"
     )
+    p = cli.add_command(subparsers, "score", summary, __doc__)
     p.add_argument("--results", required=True, help="BOP'19 results CSV (t in mm)")
     p.add_argument("--dataset", required=True, help="BOP dataset folder")
-    p.add_argument("--out", required=True, help="report folder (created)")
+    cli.add_out(p, "report folder (created)")
     p.add_argument("--models", default=None, help="models folder (default DIR/models_eval, else DIR/models)")
-    p.add_argument(
-        "--targets",
-        default=None,
-        help="BOP targets file (default DIR/test_targets_bop19.json, else every GT)",
-    )
+    p.add_argument("--targets", help="BOP targets file (default DIR/test_targets_bop19.json, else every GT)")
     p.add_argument("--split", default=None, help="split folder (default: test, or the dataset's only split)")
     p.add_argument(
         "--n-top", type=int, default=-1, help="estimates kept per target (-1: inst_count, BOP'19; 0: all)"
@@ -52,6 +47,7 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from keyloc.formats.bop_reader import DatasetError
+    from keyloc.pixels import MM_PER_M
     from keyloc.score.results import score_results, write_report
     from protocol import keyloc_version
 
@@ -65,7 +61,7 @@ def run(args) -> int:
             n_top=args.n_top,
             visib_gt_min=args.visib_gt_min,
             vsd=not args.no_vsd,
-            vsd_delta_m=args.vsd_delta_mm / 1000.0,
+            vsd_delta_m=args.vsd_delta_mm / MM_PER_M,
         )
     except (ValueError, DatasetError, OSError) as e:  # ScoreInputError and BopCsvError are ValueErrors
         print(f"keyloc score: {e}", file=sys.stderr)

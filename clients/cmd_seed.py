@@ -14,33 +14,26 @@ keyloc.generate.seed.seed_keypoints), so no service is started and `--scene` is 
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
 import numpy as np
 
+from clients import args as cli
+
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "seed",
-        help="propose N keypoints on a CAD model (random, fps, orb, sift, surf, imported)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "propose N keypoints on a CAD model (random, fps, orb, sift, surf, imported)"
+    p = cli.add_command(subparsers, "seed", summary, __doc__)
     p.add_argument("--mesh", required=True, help="mesh file (.obj, .ply, .glb/.gltf, .stl)")
     p.add_argument("--method", required=True, choices=("random", "fps", "orb", "sift", "surf", "imported"))
     p.add_argument("-n", type=int, default=12, help="number of keypoints (default 12)")
-    p.add_argument("--out", required=True, help="keypoint-set JSON to write")
-    p.add_argument("--seed", type=int, default=0)
+    cli.add_out(p, "keypoint-set JSON to write")
+    cli.add_seed(p)
     p.add_argument("--views", type=int, default=24, help="rendered views (default 24)")
     p.add_argument("--min-spacing", type=float, default=None, help="metres (default 2%% of the diameter)")
-    p.add_argument("--units", choices=("auto", "m", "mm"), default="auto")
-    p.add_argument(
-        "--force",
-        action="store_true",
-        help="accept a mesh whose diameter is outside 1 mm - 20 m (refused by default: wrong units)",
-    )
+    cli.add_units(p)
+    cli.add_force(p)
     p.add_argument("--points", help="imported: JSON [[x, y, z], ...] in metres, or a kpts3d file")
     p.add_argument(
         "--kpts3d-dataset", default=None, help="imported: dataset key of a kpts3d file (mm), e.g. lmo"

@@ -13,21 +13,17 @@ reported and the others go on; an NN service that dies ends the run within 10 s,
 
 from __future__ import annotations
 
-import argparse
-import os
 import sys
+
+from clients import args as cli
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "stream",
-        help="train live from what the scene services render (lease, train_frame)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "train live from what the scene services render (lease, train_frame)"
+    p = cli.add_command(subparsers, "stream", summary, __doc__)
     p.add_argument("--mesh", required=True)
     p.add_argument("--keypoints", required=True)
-    p.add_argument("--out", required=True, help="checkpoint path (resumed from if it exists)")
+    cli.add_out(p, "checkpoint path (resumed from if it exists)")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--frames", type=int, help="frames to render and send")
     g.add_argument("--minutes", type=float, help="training budget in minutes")
@@ -46,12 +42,11 @@ def add_parser(subparsers) -> None:
         default=None,
         help="the mesh path as the scene services see it, when it differs (containers: /data/...)",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--units", choices=("auto", "m", "mm"), default="auto")
+    cli.add_seed(p)
+    cli.add_units(p)
     p.add_argument("--config", default=None, help="JSON file with RandomizationConfig fields")
     p.add_argument("--backgrounds", default=None, help="folder of background photos")
-    p.add_argument("--width", type=int, default=None)
-    p.add_argument("--height", type=int, default=None)
+    cli.add_frame_size(p)
     p.add_argument("--mix", default=None, help="--kind frame: keyloc dataset whose frames are mixed in")
     p.add_argument("--mix-fraction", type=float, default=0.0, help="fraction of frames taken from --mix")
     p.add_argument(
@@ -68,7 +63,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--save-every", type=float, default=300.0, help="seconds between checkpoints")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--scene", nargs="+", default=None, help="endpoints of running scene services")
-    p.add_argument("--nn", default=None, help="nn_server endpoint (default: start one on loopback)")
+    cli.add_endpoints(p, scene=False)
     p.add_argument(
         "--nn-for-scene",
         default=None,
@@ -82,13 +77,10 @@ def run(args) -> int:
 
     set_thread_env()
     from clients.stream import StreamError, options_from_args, stream
-    from keyloc.control.generate import GenerateError, config_from_file
+    from keyloc.control.generate import GenerateError
 
     try:
-        overrides = {"width": args.width, "height": args.height}
-        if args.backgrounds and args.kind == "frame":
-            overrides.update(background_mode="mixed", background_dir=os.path.abspath(args.backgrounds))
-        cfg = config_from_file(args.config, **overrides)
+        cfg = cli.randomization_config(args, mix_backgrounds=args.kind == "frame")
         summary = stream(options_from_args(args, cfg))
     except (StreamError, GenerateError, ValueError, FileNotFoundError) as e:
         print(f"keyloc stream: error: {e}", file=sys.stderr)
@@ -101,12 +93,4 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    """`python -m clients.cmd_stream ...` = `keyloc stream ...`."""
-    from clients.cli import main as keyloc_main
-
-    return keyloc_main(["stream", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+main = cli.command_main("stream", __name__)

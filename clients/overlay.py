@@ -26,6 +26,8 @@ import numpy as np
 SHIFT = 4  # fixed-point bits for sub-pixel drawing
 _SCALE = 1 << SHIFT
 DEFAULT_SIGMA = 2.0
+Array = np.ndarray  # annotation shorthands
+Size = tuple[int, int]  # an image size (W, H) in px
 
 GREEN = (0, 255, 0)
 RED = (255, 40, 40)
@@ -38,13 +40,13 @@ CAPTION_BOX = (20, 20, 20)
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
-def _fixed(pts: np.ndarray) -> np.ndarray:
+def _fixed(pts: Array) -> Array:
     return np.round(np.asarray(pts, dtype=np.float64) * _SCALE).astype(np.int32)
 
 
 def project_points(
-    xyz: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
+    xyz: Array, R: Array, t: Array, K: Array, dist: Array | None = None
+) -> tuple[Array, Array]:
     """Pixel positions [N,2] of model points under T_cam_model = (R, t), and their camera depth z [N]."""
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     z = xyz @ R[2] + t[2]
@@ -60,14 +62,8 @@ def project_points(
 
 
 def silhouette_mask(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
-    K: np.ndarray,
-    image_size: tuple[int, int],
-    dist: np.ndarray | None = None,
-) -> np.ndarray:
+    vertices: Array, faces: Array, R: Array, t: Array, K: Array, image_size: Size, dist: Array | None = None
+) -> Array:
     """uint8 HxW mask (255 inside) of the projected mesh: faces filled one by one. image_size = (W, H)."""
     w, h = image_size
     uv, z = project_points(vertices, R, t, K, dist)
@@ -87,21 +83,15 @@ def silhouette_mask(
 
 
 def mesh_outline(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
-    K: np.ndarray,
-    image_size: tuple[int, int],
-    dist: np.ndarray | None = None,
-) -> list[np.ndarray]:
+    vertices: Array, faces: Array, R: Array, t: Array, K: Array, image_size: Size, dist: Array | None = None
+) -> list[Array]:
     """Outer silhouette contours of the projected mesh, each an int [M, 2] array of (u, v) pixel centres."""
     mask = silhouette_mask(vertices, faces, R, t, K, image_size, dist)
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     return [c.reshape(-1, 2) for c in contours]
 
 
-def ellipse_axes(cov: np.ndarray, sigma: float = DEFAULT_SIGMA) -> tuple[float, float, float]:
+def ellipse_axes(cov: Array, sigma: float = DEFAULT_SIGMA) -> tuple[float, float, float]:
     """(major, minor, angle_deg): semi-axes sigma·√λ of a 2x2 covariance (px²) and the major axis's angle from
     the u axis towards v, in degrees."""
     w, V = np.linalg.eigh(np.asarray(cov, dtype=np.float64))
@@ -111,9 +101,7 @@ def ellipse_axes(cov: np.ndarray, sigma: float = DEFAULT_SIGMA) -> tuple[float, 
     return float(major), float(minor), angle
 
 
-def draw_outline(
-    image: np.ndarray, contours: Sequence[np.ndarray], color=GREEN, thickness: int = 2
-) -> np.ndarray:
+def draw_outline(image: Array, contours: Sequence[Array], color=GREEN, thickness: int = 2) -> Array:
     out = np.ascontiguousarray(image).copy()
     if len(contours):
         cv2.polylines(out, [c.reshape(-1, 1, 2).astype(np.int32) for c in contours], True, color, thickness)
@@ -121,15 +109,15 @@ def draw_outline(
 
 
 def draw_keypoints(
-    image: np.ndarray,
-    uv: np.ndarray,
+    image: Array,
+    uv: Array,
     color=RED,
     radius: float = 3.0,
     labels: Sequence[str] | None = None,
-    cov: np.ndarray | None = None,
+    cov: Array | None = None,
     sigma: float = DEFAULT_SIGMA,
     ellipse_color=YELLOW,
-) -> np.ndarray:
+) -> Array:
     """Keypoints as filled dots (and labels), each with its `sigma` uncertainty ellipse when cov is given."""
     out = np.ascontiguousarray(image).copy()
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
@@ -149,19 +137,19 @@ def draw_keypoints(
 
 
 def draw_pose_overlay(
-    image: np.ndarray,
-    K: np.ndarray,
-    R: np.ndarray | None = None,
-    t: np.ndarray | None = None,
-    mesh: tuple[np.ndarray, np.ndarray] | None = None,
-    uv: np.ndarray | None = None,
-    cov: np.ndarray | None = None,
+    image: Array,
+    K: Array,
+    R: Array | None = None,
+    t: Array | None = None,
+    mesh: tuple[Array, Array] | None = None,
+    uv: Array | None = None,
+    cov: Array | None = None,
     sigma: float = DEFAULT_SIGMA,
-    dist: np.ndarray | None = None,
-    gt_pose: tuple[np.ndarray, np.ndarray] | None = None,
+    dist: Array | None = None,
+    gt_pose: tuple[Array, Array] | None = None,
     labels: Sequence[str] | None = None,
     title: str | None = None,
-) -> np.ndarray:
+) -> Array:
     """The full overlay: ground-truth outline (cyan, if given), estimated outline (green), keypoints (red) with
     their sigma ellipses (yellow), and a title line. mesh = (vertices [V,3] in model units of the pose, faces)."""
     h, w = image.shape[:2]
@@ -181,7 +169,7 @@ def draw_pose_overlay(
 
 
 def draw_caption(
-    image: np.ndarray, text: str, corner: tuple[int, int], scale: float, anchor: str = "top"
+    image: Array, text: str, corner: tuple[int, int], scale: float, anchor: str = "top"
 ) -> tuple[int, int, int, int]:
     """Draw `text` in place on a filled CAPTION_BOX box whose top-left (anchor "top") or bottom-left ("bottom")
     corner is `corner` = (x, y); returns the box (x0, y0, x1, y1), clipped to the image."""
@@ -199,13 +187,13 @@ def draw_caption(
 
 
 def contact_sheet(
-    images: Sequence[np.ndarray],
+    images: Sequence[Array],
     cols: int = 4,
     tile_width: int = 320,
     labels: Sequence[str] | None = None,
     pad: int = 4,
     background: tuple[int, int, int] = (32, 32, 32),
-) -> np.ndarray:
+) -> Array:
     """Images resized to tile_width (aspect kept, tiles as tall as the tallest) in a grid of `cols` columns."""
     if not images:
         raise ValueError("contact_sheet needs at least one image")

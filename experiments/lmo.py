@@ -60,6 +60,7 @@ def _warm_torch() -> None:
 _warm_torch()
 
 from experiments import lmo_data as D  # noqa: E402
+from keyloc.score.evaluate import clean_json  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 REPORT_DIR = REPO / "experiments" / "reports" / "lmo"
@@ -646,26 +647,12 @@ def run_pieces(opts, plist: list[dict], log=print) -> list[Path]:
                 r = run_piece(ctx, p, opts, log)
                 r["render_seconds"] = ctx.render_seconds
                 path = out_dir / f"{piece_name(p)}.json"
-                path.write_text(json.dumps(clean(r), indent=1))
+                path.write_text(json.dumps(clean_json(r), indent=1))
                 written.append(path)
                 log(f"  wrote {path}")
         finally:
             ctx.close()
     return written
-
-
-def clean(o):
-    if isinstance(o, dict):
-        return {str(k): clean(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [clean(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return clean(o.tolist())
-    if isinstance(o, np.floating | float):
-        return float(o) if math.isfinite(float(o)) else None
-    if isinstance(o, np.integer):
-        return int(o)
-    return o
 
 
 # ---------------------------------------------------------------------------------------------- merge
@@ -807,6 +794,21 @@ def write_figures(out_dir: Path, exp1: list[dict], exp2: list[dict]) -> list[Pat
     import matplotlib.pyplot as plt
 
     figs = []
+
+    def style(ax, title: str, xlabel: str, ymax: float, legend_size: int) -> None:
+        ax.set_title(title)
+        ax.set_xlabel(xlabel)
+        ax.set_ylim(0, ymax)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=legend_size)
+
+    def save(fig, name: str) -> None:
+        p = out_dir / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        figs.append(p)
+
     if exp2:
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
         for ax, split in zip(axes, ("real", "synthetic")):
@@ -816,16 +818,8 @@ def write_figures(out_dir: Path, exp1: list[dict], exp2: list[dict]) -> list[Pat
                 pc = m["pck_at_c"]
                 if pc["pck"] is not None:
                     ax.plot(pc["c_px"], pc["pck"], label=r["net"])
-            ax.set_title(f"PCK@c, {split} (Fig. 3)")
-            ax.set_xlabel("c (px)")
-            ax.set_ylim(0, 1)
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
-        p = out_dir / "fig3_pck_at_c.png"
-        fig.tight_layout()
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        figs.append(p)
+            style(ax, f"PCK@c, {split} (Fig. 3)", "c (px)", 1, 7)
+        save(fig, "fig3_pck_at_c.png")
         nets = [r for r in exp2 if r["eval"]["real"].get("precision_at_s")]
         if nets:
             fig, axes = plt.subplots(len(nets), 2, figsize=(10, 3.6 * len(nets)), squeeze=False)
@@ -837,16 +831,8 @@ def write_figures(out_dir: Path, exp1: list[dict], exp2: list[dict]) -> list[Pat
                         k for k in pr if k not in ("s", "ideal") and not k.endswith("_visible")
                     ):
                         ax.plot(pr["s"], pr[key], ":" if key.endswith("uncal") else "-", label=key)
-                    ax.set_title(f"{r['net']}: precision@s, {split} (Fig. 4)")
-                    ax.set_xlabel("s")
-                    ax.set_ylim(0, 1.02)
-                    ax.grid(alpha=0.3)
-                    ax.legend(fontsize=6)
-            p = out_dir / "fig4_precision_at_s.png"
-            fig.tight_layout()
-            fig.savefig(p, dpi=110)
-            plt.close(fig)
-            figs.append(p)
+                    style(ax, f"{r['net']}: precision@s, {split} (Fig. 4)", "s", 1.02, 6)
+            save(fig, "fig4_precision_at_s.png")
     if exp1:
         fig, ax = plt.subplots(figsize=(7, 4))
         labels, real, syn = [], [], []
@@ -862,11 +848,7 @@ def write_figures(out_dir: Path, exp1: list[dict], exp2: list[dict]) -> list[Pat
         ax.set_ylim(0, 1)
         ax.legend()
         ax.set_title("Experiment 1: PCK, real vs synthetic")
-        p = out_dir / "exp1_pck.png"
-        fig.tight_layout()
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        figs.append(p)
+        save(fig, "exp1_pck.png")
     return figs
 
 

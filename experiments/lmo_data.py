@@ -186,15 +186,11 @@ def render_cache(
                 inst = g.instances[0]
                 cv2.imwrite(str(d / f"{i:06d}.png"), g.rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
                 tmp = d / f".{i:06d}.tmp.npz"
+                pose_gt = {k: getattr(inst, k) for k in ("R", "t", "prior_R", "prior_t", "uv", "vis")}
                 np.savez(
                     tmp,
                     K=g.K,
-                    R=inst.R,
-                    t=inst.t,
-                    prior_R=inst.prior_R,
-                    prior_t=inst.prior_t,
-                    uv=inst.uv,
-                    vis=inst.vis,
+                    **pose_gt,
                     bbox_obj=np.asarray(inst.bbox_obj, np.float64),
                     px_count_all=float(inst.px_count_all),
                     visib_fract=float(inst.visib_fract),

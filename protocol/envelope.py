@@ -96,6 +96,14 @@ def _reject(code: str, branch: str, message: str, field: str | None) -> OpError:
     return err
 
 
+def _bad_request(branch: str, message: str, field: str | None) -> OpError:
+    return _reject("bad_request", branch, message, field)
+
+
+def _too_large(branch: str, message: str, field: str | None) -> OpError:
+    return _reject("too_large", branch, message, field)
+
+
 @dataclass(frozen=True)
 class Image:
     """An image to send PNG- or JPEG-encoded: uint8 HxWx3 RGB (or HxWx1 grey)."""
@@ -251,8 +259,7 @@ def _is_unicode_text(header: dict) -> bool:
 def parse_header(frame: memoryview) -> dict:
     """Frame 0 -> a JSON object, bounded in size, with NaN/Infinity rejected."""
     if frame.nbytes > MAX_HEADER_BYTES:
-        raise _reject(
-            "too_large",
+        raise _too_large(
             DecodeBranch.HEADER_TOO_LARGE,
             f"header is {frame.nbytes} bytes; the limit is {MAX_HEADER_BYTES}",
             "header",
@@ -261,28 +268,23 @@ def parse_header(frame: memoryview) -> dict:
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
-        raise _reject("bad_request", DecodeBranch.HEADER_NOT_UTF8, "header is not UTF-8", "header") from None
+        raise _bad_request(DecodeBranch.HEADER_NOT_UTF8, "header is not UTF-8", "header") from None
     try:
         header = json.loads(text, parse_constant=_reject_nonfinite)
     except ValueError as e:
         if str(e) in ("NaN", "Infinity", "-Infinity"):
-            raise _reject(
-                "bad_request", DecodeBranch.HEADER_NONFINITE, "header contains NaN or Infinity", "header"
+            raise _bad_request(
+                DecodeBranch.HEADER_NONFINITE, "header contains NaN or Infinity", "header"
             ) from None
-        raise _reject(
-            "bad_request", DecodeBranch.HEADER_NOT_JSON, f"header is not JSON: {e}", "header"
-        ) from None
+        raise _bad_request(DecodeBranch.HEADER_NOT_JSON, f"header is not JSON: {e}", "header") from None
     except RecursionError:
-        raise _reject(
-            "bad_request", DecodeBranch.HEADER_NOT_JSON, "header nests too deeply", "header"
-        ) from None
+        raise _bad_request(DecodeBranch.HEADER_NOT_JSON, "header nests too deeply", "header") from None
     if not isinstance(header, dict):
-        raise _reject("bad_request", DecodeBranch.HEADER_NOT_OBJECT, "header must be a JSON object", "header")
+        raise _bad_request(DecodeBranch.HEADER_NOT_OBJECT, "header must be a JSON object", "header")
     # A lone UTF-16 surrogate escape decodes to a str that cannot be encoded again: an id or op holding one would
     # make the reply unsendable, so the header is refused as a whole.
     if _SURROGATE_ESCAPE.search(raw) and not _is_unicode_text(header):
-        raise _reject(
-            "bad_request",
+        raise _bad_request(
             DecodeBranch.HEADER_NOT_UNICODE,
             "header holds a lone UTF-16 surrogate escape (\\ud800-\\udfff without its pair)",
             "header",
@@ -301,10 +303,10 @@ def recover_op_id(header: dict) -> tuple[str | None, str | None]:
 
 def _check_common(header: dict, allowed: frozenset) -> None:
     if "v" not in header:
-        raise _reject("bad_request", DecodeBranch.VERSION_MISSING, "v (protocol version) is required", "v")
+        raise _bad_request(DecodeBranch.VERSION_MISSING, "v (protocol version) is required", "v")
     v = header["v"]
     if isinstance(v, bool) or not isinstance(v, int):
-        raise _reject("bad_request", DecodeBranch.VERSION_MISSING, "v must be an integer", "v")
+        raise _bad_request(DecodeBranch.VERSION_MISSING, "v must be an integer", "v")
     if v not in SUPPORTED_VERSIONS:
         raise _reject(
             "version_mismatch",
@@ -314,50 +316,37 @@ def _check_common(header: dict, allowed: frozenset) -> None:
         )
     op = header.get("op")
     if not isinstance(op, str) or not (0 < len(op) <= MAX_NAME_CHARS):
-        raise _reject("bad_request", DecodeBranch.OP_INVALID, "op must be a non-empty string", "op")
+        raise _bad_request(DecodeBranch.OP_INVALID, "op must be a non-empty string", "op")
     id_ = header.get("id")
     if not isinstance(id_, str) or not (0 < len(id_) <= MAX_ID_CHARS):
-        raise _reject(
-            "bad_request",
-            DecodeBranch.ID_INVALID,
-            f"id must be a string of 1..{MAX_ID_CHARS} characters",
-            "id",
+        raise _bad_request(
+            DecodeBranch.ID_INVALID, f"id must be a string of 1..{MAX_ID_CHARS} characters", "id"
         )
     for key in header:
         if key not in allowed:
             where = "inside args" if key not in RESERVED_KEYS else "only in the other direction"
-            raise _reject(
-                "bad_request",
-                DecodeBranch.UNKNOWN_KEY,
-                f"unexpected top-level key {key!r}; op fields belong {where}",
-                key,
+            raise _bad_request(
+                DecodeBranch.UNKNOWN_KEY, f"unexpected top-level key {key!r}; op fields belong {where}", key
             )
 
 
 def _check_buffer_entry(i: int, entry: Any, names: set[str]) -> tuple[str, str, tuple[int, ...], str | None]:
     f = f"buffers[{i}]"
     if not isinstance(entry, dict):
-        raise _reject("bad_request", DecodeBranch.BUFFER_ENTRY, f"{f} must be an object", f)
+        raise _bad_request(DecodeBranch.BUFFER_ENTRY, f"{f} must be an object", f)
     extra = set(entry) - {"name", "dtype", "shape", "encoding"}
     if extra:
-        raise _reject("bad_request", DecodeBranch.BUFFER_ENTRY, f"{f} has unknown keys {sorted(extra)}", f)
+        raise _bad_request(DecodeBranch.BUFFER_ENTRY, f"{f} has unknown keys {sorted(extra)}", f)
     name = entry.get("name")
     if not isinstance(name, str) or not (0 < len(name) <= MAX_NAME_CHARS):
-        raise _reject(
-            "bad_request", DecodeBranch.BUFFER_NAME, f"{f}.name must be a non-empty string", f + ".name"
-        )
+        raise _bad_request(DecodeBranch.BUFFER_NAME, f"{f}.name must be a non-empty string", f + ".name")
     if name in names:
-        raise _reject(
-            "bad_request", DecodeBranch.BUFFER_DUPLICATE, f"buffer name {name!r} repeats", f + ".name"
-        )
+        raise _bad_request(DecodeBranch.BUFFER_DUPLICATE, f"buffer name {name!r} repeats", f + ".name")
     names.add(name)
     dtype = entry.get("dtype")
     if dtype not in DTYPES:
-        raise _reject(
-            "bad_request",
-            DecodeBranch.BUFFER_DTYPE,
-            f"{f}.dtype must be one of {list(DTYPES)}, got {dtype!r}",
-            f + ".dtype",
+        raise _bad_request(
+            DecodeBranch.BUFFER_DTYPE, f"{f}.dtype must be one of {list(DTYPES)}, got {dtype!r}", f + ".dtype"
         )
     shape = entry.get("shape")
     if (
@@ -365,8 +354,7 @@ def _check_buffer_entry(i: int, entry: Any, names: set[str]) -> tuple[str, str, 
         or len(shape) > 8
         or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
     ):
-        raise _reject(
-            "bad_request",
+        raise _bad_request(
             DecodeBranch.BUFFER_SHAPE,
             f"{f}.shape must be a list of at most 8 non-negative integers",
             f + ".shape",
@@ -374,15 +362,11 @@ def _check_buffer_entry(i: int, entry: Any, names: set[str]) -> tuple[str, str, 
     encoding = entry.get("encoding")
     if encoding is not None:
         if encoding not in ENCODINGS:
-            raise _reject(
-                "bad_request",
-                DecodeBranch.IMAGE_ENCODING,
-                f"{f}.encoding must be one of {list(ENCODINGS)}",
-                f + ".encoding",
+            raise _bad_request(
+                DecodeBranch.IMAGE_ENCODING, f"{f}.encoding must be one of {list(ENCODINGS)}", f + ".encoding"
             )
         if dtype != "uint8" or len(shape) != 3 or shape[2] not in (1, 3) or shape[0] == 0 or shape[1] == 0:
-            raise _reject(
-                "bad_request",
+            raise _bad_request(
                 DecodeBranch.IMAGE_SHAPE,
                 f"{f}: an encoded image needs dtype uint8 and shape [H, W, 1|3] with H, W > 0",
                 f + ".shape",
@@ -393,8 +377,7 @@ def _check_buffer_entry(i: int, entry: Any, names: set[str]) -> tuple[str, str, 
 def _declared_sizes(descs: list, nframes: int) -> list[tuple[str, str, tuple[int, ...], str | None, int]]:
     """Validate every descriptor and the size limits before touching any buffer bytes."""
     if len(descs) != nframes:
-        raise _reject(
-            "bad_request",
+        raise _bad_request(
             DecodeBranch.BUFFER_COUNT,
             f"header declares {len(descs)} buffers but {nframes} buffer frames arrived",
             "buffers",
@@ -408,8 +391,7 @@ def _declared_sizes(descs: list, nframes: int) -> list[tuple[str, str, tuple[int
         # have it (numpy refuses any shape whose non-zero dimensions multiply past its index range).
         extent = math.prod(d for d in shape if d)
         if extent > MAX_ELEMENTS:
-            raise _reject(
-                "too_large",
+            raise _too_large(
                 DecodeBranch.BUFFER_ELEMENTS,
                 # (the product itself is not printed: it may have more digits than Python converts to text)
                 f"buffer {name!r}: the non-zero dimensions of its shape multiply to more than {MAX_ELEMENTS} "
@@ -418,16 +400,14 @@ def _declared_sizes(descs: list, nframes: int) -> list[tuple[str, str, tuple[int
             )
         nbytes = math.prod(shape) * _ITEMSIZE[dtype]
         if nbytes > MAX_BUFFER_BYTES:
-            raise _reject(
-                "too_large",
+            raise _too_large(
                 DecodeBranch.BUFFER_TOO_LARGE,
                 f"buffer {name!r} declares {nbytes} bytes; the limit is {MAX_BUFFER_BYTES}",
                 f"buffers[{i}].shape",
             )
         total += nbytes
         if total > MAX_TOTAL_BYTES:
-            raise _reject(
-                "too_large",
+            raise _too_large(
                 DecodeBranch.TOTAL_TOO_LARGE,
                 f"buffers declare {total} bytes in total; the limit is {MAX_TOTAL_BYTES}",
                 "buffers",
@@ -482,11 +462,10 @@ def _decode_image(name: str, i: int, data: memoryview, encoding: str, shape: tup
     try:
         h, w, c = image_header_shape(data, encoding)
     except (ValueError, struct.error) as e:
-        raise _reject("bad_request", DecodeBranch.IMAGE_HEADER, f"buffer {name!r}: {e}", f) from None
+        raise _bad_request(DecodeBranch.IMAGE_HEADER, f"buffer {name!r}: {e}", f) from None
     # The decompression-bomb guard: the declared shape (already within the limits) must match the header.
     if (h, w) != shape[:2] or (c == 1) != (shape[2] == 1):
-        raise _reject(
-            "bad_request",
+        raise _bad_request(
             DecodeBranch.IMAGE_HEADER_MISMATCH,
             f"buffer {name!r}: declared shape {list(shape)} but the {encoding} header says {[h, w, c]}",
             f + ".shape",
@@ -494,15 +473,12 @@ def _decode_image(name: str, i: int, data: memoryview, encoding: str, shape: tup
     flag = cv2.IMREAD_GRAYSCALE if shape[2] == 1 else cv2.IMREAD_COLOR
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None:
-        raise _reject(
-            "bad_request", DecodeBranch.IMAGE_DECODE, f"buffer {name!r}: {encoding} does not decode", f
-        )
+        raise _bad_request(DecodeBranch.IMAGE_DECODE, f"buffer {name!r}: {encoding} does not decode", f)
     img = (
         img[:, :, None] if img.ndim == 2 else img[:, :, ::-1]
     )  # OpenCV decodes to BGR; keyloc images are RGB
     if img.shape != shape:
-        raise _reject(
-            "bad_request",
+        raise _bad_request(
             DecodeBranch.IMAGE_DECODE,
             f"buffer {name!r}: decoded shape {list(img.shape)} differs from declared {list(shape)}",
             f + ".shape",
@@ -522,8 +498,7 @@ def _decode_buffers(descs: list, frames: Sequence[memoryview], originals: Sequen
             buffers[name] = _decode_image(name, i, data, encoding, shape)
             continue
         if data.nbytes != nbytes:
-            raise _reject(
-                "bad_request",
+            raise _bad_request(
                 DecodeBranch.BUFFER_LENGTH,
                 f"buffer {name!r}: shape {list(shape)} of {dtype} needs {nbytes} bytes, got {data.nbytes}",
                 f"buffers[{i}].shape",
@@ -531,11 +506,8 @@ def _decode_buffers(descs: list, frames: Sequence[memoryview], originals: Sequen
         if dtype == "bool":
             u = np.frombuffer(data, np.uint8)
             if u.size and u.max() > 1:
-                raise _reject(
-                    "bad_request",
-                    DecodeBranch.BOOL_VALUES,
-                    f"buffer {name!r}: bool bytes must be 0 or 1",
-                    f"buffers[{i}]",
+                raise _bad_request(
+                    DecodeBranch.BOOL_VALUES, f"buffer {name!r}: bool bytes must be 0 or 1", f"buffers[{i}]"
                 )
         buffers[name] = np.frombuffer(data, _WIRE_DTYPE[dtype]).reshape(shape)
     return buffers, raw
@@ -544,19 +516,16 @@ def _decode_buffers(descs: list, frames: Sequence[memoryview], originals: Sequen
 def _decode(frames: Sequence[Any], check_header) -> Message:
     """The steps requests and replies share: frame count, header, `check_header(header)`, then the buffers."""
     if len(frames) == 0:
-        raise _reject("bad_request", DecodeBranch.NO_FRAMES, "empty message", "header")
+        raise _bad_request(DecodeBranch.NO_FRAMES, "empty message", "header")
     if len(frames) > MAX_FRAMES:
-        raise _reject(
-            "too_large",
-            DecodeBranch.TOO_MANY_FRAMES,
-            f"{len(frames)} frames; the limit is {MAX_FRAMES}",
-            "buffers",
+        raise _too_large(
+            DecodeBranch.TOO_MANY_FRAMES, f"{len(frames)} frames; the limit is {MAX_FRAMES}", "buffers"
         )
     views = [_frame_view(f) for f in frames]
     header = check_header(parse_header(views[0]))
     descs = header.setdefault("buffers", [])
     if not isinstance(descs, list):
-        raise _reject("bad_request", DecodeBranch.BUFFERS_NOT_LIST, "buffers must be a list", "buffers")
+        raise _bad_request(DecodeBranch.BUFFERS_NOT_LIST, "buffers must be a list", "buffers")
     buffers, raw = _decode_buffers(descs, views[1:], frames[1:])
     return Message(header=header, buffers=buffers, raw=raw)
 
@@ -564,7 +533,7 @@ def _decode(frames: Sequence[Any], check_header) -> Message:
 def _check_request(header: dict) -> dict:
     _check_common(header, REQUEST_KEYS)
     if not isinstance(header.setdefault("args", {}), dict):
-        raise _reject("bad_request", DecodeBranch.ARGS_NOT_OBJECT, "args must be a JSON object", "args")
+        raise _bad_request(DecodeBranch.ARGS_NOT_OBJECT, "args must be a JSON object", "args")
     return header
 
 
@@ -576,12 +545,12 @@ def _check_reply(header: dict) -> dict:
     ok = header.get("ok")
     if ok is True:
         if not isinstance(header.setdefault("result", {}), dict):
-            raise _reject("bad_request", DecodeBranch.REPLY_FIELDS, "result must be an object", "result")
+            raise _bad_request(DecodeBranch.REPLY_FIELDS, "result must be an object", "result")
     elif ok is False:
         if not isinstance(header.get("error"), dict):
-            raise _reject("bad_request", DecodeBranch.REPLY_FIELDS, "error must be an object", "error")
+            raise _bad_request(DecodeBranch.REPLY_FIELDS, "error must be an object", "error")
     else:
-        raise _reject("bad_request", DecodeBranch.REPLY_FIELDS, "ok must be true or false", "ok")
+        raise _bad_request(DecodeBranch.REPLY_FIELDS, "ok must be true or false", "ok")
     return header
 
 

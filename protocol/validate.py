@@ -21,10 +21,23 @@ def _bad(field: str, message: str) -> OpError:
     return OpError("bad_request", f"{field}: {message}", field)
 
 
-def get_str(args: dict, name: str, default: Any = _MISSING, choices: Sequence[str] | None = None) -> str:
+def _value(args: dict, name: str, default: Any) -> Any:
+    """args[name], else the default; a field without either is required."""
     v = args.get(name, default)
     if v is _MISSING:
         raise _bad(name, "is required")
+    return v
+
+
+def _check_range(name: str, v: float, lo: float | None, hi: float | None) -> None:
+    if lo is not None and v < lo:
+        raise _bad(name, f"must be >= {lo}, got {v}")
+    if hi is not None and v > hi:
+        raise _bad(name, f"must be <= {hi}, got {v}")
+
+
+def get_str(args: dict, name: str, default: Any = _MISSING, choices: Sequence[str] | None = None) -> str:
+    v = _value(args, name, default)
     if not isinstance(v, str):
         raise _bad(name, f"must be a string, got {type(v).__name__}")
     if choices is not None and v not in choices:
@@ -33,9 +46,7 @@ def get_str(args: dict, name: str, default: Any = _MISSING, choices: Sequence[st
 
 
 def get_bool(args: dict, name: str, default: Any = _MISSING) -> bool:
-    v = args.get(name, default)
-    if v is _MISSING:
-        raise _bad(name, "is required")
+    v = _value(args, name, default)
     if not isinstance(v, bool):
         raise _bad(name, f"must be true or false, got {type(v).__name__}")
     return v
@@ -44,41 +55,29 @@ def get_bool(args: dict, name: str, default: Any = _MISSING) -> bool:
 def get_int(
     args: dict, name: str, default: Any = _MISSING, lo: int | None = None, hi: int | None = None
 ) -> int:
-    v = args.get(name, default)
-    if v is _MISSING:
-        raise _bad(name, "is required")
+    v = _value(args, name, default)
     if isinstance(v, bool) or not isinstance(v, int):
         raise _bad(name, f"must be an integer, got {type(v).__name__}")
-    if lo is not None and v < lo:
-        raise _bad(name, f"must be >= {lo}, got {v}")
-    if hi is not None and v > hi:
-        raise _bad(name, f"must be <= {hi}, got {v}")
+    _check_range(name, v, lo, hi)
     return v
 
 
 def get_float(
     args: dict, name: str, default: Any = _MISSING, lo: float | None = None, hi: float | None = None
 ) -> float:
-    v = args.get(name, default)
-    if v is _MISSING:
-        raise _bad(name, "is required")
+    v = _value(args, name, default)
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise _bad(name, f"must be a number, got {type(v).__name__}")
     v = float(v)
     if not math.isfinite(v):
         raise _bad(name, "must be finite")
-    if lo is not None and v < lo:
-        raise _bad(name, f"must be >= {lo}, got {v}")
-    if hi is not None and v > hi:
-        raise _bad(name, f"must be <= {hi}, got {v}")
+    _check_range(name, v, lo, hi)
     return v
 
 
 def get_matrix(args: dict, name: str, shape: tuple[int | None, ...], default: Any = _MISSING) -> np.ndarray:
     """A nested JSON list of numbers as a float64 array of `shape` (None = any length), finite."""
-    v = args.get(name, default)
-    if v is _MISSING:
-        raise _bad(name, "is required")
+    v = _value(args, name, default)
     if v is None:
         return None  # type: ignore[return-value]
     try:

@@ -226,10 +226,10 @@ def _finite_or_none(v):
 
 
 def _one(m, Re, te_, Rg, tg, K, pts, faces, syms, symmetric, i, kp3d, uv_gt, kp_mask) -> float:
-    if m == "add":
-        return pe.add(Re, te_, Rg, tg, pts)
-    if m == "adi":
-        return pe.adi(Re, te_, Rg, tg, pts)
+    if m in ("add", "adi"):
+        return getattr(pe, m)(Re, te_, Rg, tg, pts)
+    if m in ("mssd", "acpd", "mcpd"):
+        return getattr(pe, m)(Re, te_, Rg, tg, pts, syms)
     if m == "ad":
         return pe.ad(Re, te_, Rg, tg, pts, symmetric)
     if m == "re":
@@ -238,14 +238,8 @@ def _one(m, Re, te_, Rg, tg, K, pts, faces, syms, symmetric, i, kp3d, uv_gt, kp_
         return pe.te(te_, tg)
     if m == "proj":
         return pe.proj(Re, te_, Rg, tg, K, pts)
-    if m == "mssd":
-        return pe.mssd(Re, te_, Rg, tg, pts, syms)
     if m == "mspd":
         return pe.mspd(Re, te_, Rg, tg, K, pts, syms)
-    if m == "acpd":
-        return pe.acpd(Re, te_, Rg, tg, pts, syms)
-    if m == "mcpd":
-        return pe.mcpd(Re, te_, Rg, tg, pts, syms)
     if m == "iou":
         return pe.iou_silhouette(Re, te_, Rg, tg, K, pts, faces)
     if m == "rperr":

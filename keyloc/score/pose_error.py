@@ -20,16 +20,20 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
+# Annotation shorthands: an array, and a symmetry set (R_syms [S,3,3], t_syms [S,3] metres).
+Array = np.ndarray
+Syms = tuple[np.ndarray, np.ndarray]
+
 # Symmetry sets are processed in chunks so that S·M transformed points never exceed this many (memory bound).
 _SYM_CHUNK_POINTS = 2_000_000
 
 
-def transform_pts(pts: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+def transform_pts(pts: Array, R: Array, t: Array) -> Array:
     """x_cam = R·x + t for every row of pts [M,3]."""
     return pts @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
 
 
-def project_pts(pts: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+def project_pts(pts: Array, K: Array, R: Array, t: Array) -> Array:
     """Pixels [M,2] of model points: (u, v, 1)·z = K·(R·x + t)."""
     P = np.asarray(K, np.float64) @ np.hstack(
         [np.asarray(R, np.float64), np.asarray(t, np.float64).reshape(3, 1)]
@@ -38,13 +42,13 @@ def project_pts(pts: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) ->
     return x[:, :2] / x[:, 2:3]
 
 
-def add(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray) -> float:
+def add(R_e: Array, t_e: Array, R_g: Array, t_g: Array, pts: Array) -> float:
     """ADD (Hinterstoisser et al., ACCV'12): mean over model points x of ‖(R_e·x + t_e) − (R_g·x + t_g)‖ [m]."""
     d = transform_pts(pts, R_e, t_e) - transform_pts(pts, R_g, t_g)
     return float(np.linalg.norm(d, axis=1).mean())
 
 
-def adi(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray) -> float:
+def adi(R_e: Array, t_e: Array, R_g: Array, t_g: Array, pts: Array) -> float:
     """ADI / ADD-S (Hinterstoisser et al.): mean over GT-posed points of the distance to the nearest
     estimate-posed point, e = mean_{x∈M} min_{y∈M} ‖(R_g·x + t_g) − (R_e·y + t_e)‖ [m].
 
@@ -57,9 +61,7 @@ def adi(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, pts:
     return float(dists.mean())
 
 
-def ad(
-    R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, pts: np.ndarray, symmetric: bool
-) -> float:
+def ad(R_e: Array, t_e: Array, R_g: Array, t_g: Array, pts: Array, symmetric: bool) -> float:
     """BOP's "ad" error: ADI for symmetric objects (models_info lists symmetries), ADD otherwise [m]."""
     return adi(R_e, t_e, R_g, t_g, pts) if symmetric else add(R_e, t_e, R_g, t_g, pts)
 
@@ -69,7 +71,7 @@ def bop_correct(error_m: float, diameter_m: float, k: float = 0.1) -> bool:
     return bool(error_m < k * diameter_m)
 
 
-def re_rad(R_e: np.ndarray, R_g: np.ndarray) -> float:
+def re_rad(R_e: Array, R_g: Array) -> float:
     """Rotation error in radians: arccos((tr(R_e·R_g⁻¹) − 1) / 2), the argument clipped to [−1, 1].
 
     For a rotation R_g⁻¹ = R_gᵀ; like bop_toolkit we use the inverse, which keeps the digits identical for the
@@ -85,7 +87,7 @@ def re_rad(R_e: np.ndarray, R_g: np.ndarray) -> float:
     return math.acos(min(1.0, max(-1.0, c)))
 
 
-def re(R_e: np.ndarray, R_g: np.ndarray) -> float:
+def re(R_e: Array, R_g: Array) -> float:
     """Rotation error RE in degrees: (180/π)·arccos((tr(R_e·R_gᵀ) − 1) / 2), argument clipped to [−1, 1].
 
     The thesis misprints this formula; keyloc (and bop_toolkit) use this one. See `re_rad`.
@@ -93,16 +95,14 @@ def re(R_e: np.ndarray, R_g: np.ndarray) -> float:
     return math.degrees(re_rad(R_e, R_g))
 
 
-def te(t_e: np.ndarray, t_g: np.ndarray) -> float:
+def te(t_e: Array, t_g: Array) -> float:
     """Translation error TE = ‖t_e − t_g‖ [m]."""
     return float(
         np.linalg.norm(np.asarray(t_g, np.float64).reshape(3) - np.asarray(t_e, np.float64).reshape(3))
     )
 
 
-def proj(
-    R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray, K: np.ndarray, pts: np.ndarray
-) -> float:
+def proj(R_e: Array, t_e: Array, R_g: Array, t_g: Array, K: Array, pts: Array) -> float:
     """2D projection error (Brachmann et al., CVPR'16): mean over model points of
     ‖π(K, R_e·x + t_e) − π(K, R_g·x + t_g)‖ [px]."""
     return float(np.linalg.norm(project_pts(pts, K, R_e, t_e) - project_pts(pts, K, R_g, t_g), axis=1).mean())
@@ -114,7 +114,7 @@ def _sym_chunks(n_sym: int, n_pts: int):
         yield slice(a, min(n_sym, a + step))
 
 
-def _gt_sym_poses(R_g: np.ndarray, t_g: np.ndarray, syms: tuple[np.ndarray, np.ndarray]):
+def _gt_sym_poses(R_g: Array, t_g: Array, syms: Syms):
     """(R_g·R_s, R_g·t_s + t_g) for every symmetry s."""
     R_syms, t_syms = syms
     R_g = np.asarray(R_g, np.float64)
@@ -123,14 +123,8 @@ def _gt_sym_poses(R_g: np.ndarray, t_g: np.ndarray, syms: tuple[np.ndarray, np.n
 
 
 def _sym_point_dists(
-    R_e: np.ndarray,
-    t_e: np.ndarray,
-    R_g: np.ndarray,
-    t_g: np.ndarray,
-    pts: np.ndarray,
-    syms: tuple[np.ndarray, np.ndarray],
-    reduce: str,
-) -> np.ndarray:
+    R_e: Array, t_e: Array, R_g: Array, t_g: Array, pts: Array, syms: Syms, reduce: str
+) -> Array:
     """Per symmetry s: reduce_x ‖(R_e·x + t_e) − (R_g·R_s·x + R_g·t_s + t_g)‖, reduce = max or mean."""
     pe = transform_pts(pts, R_e, t_e)
     Rs, ts = _gt_sym_poses(R_g, t_g, syms)
@@ -142,28 +136,13 @@ def _sym_point_dists(
     return out
 
 
-def mssd(
-    R_e: np.ndarray,
-    t_e: np.ndarray,
-    R_g: np.ndarray,
-    t_g: np.ndarray,
-    pts: np.ndarray,
-    syms: tuple[np.ndarray, np.ndarray],
-) -> float:
+def mssd(R_e: Array, t_e: Array, R_g: Array, t_g: Array, pts: Array, syms: Syms) -> float:
     """MSSD (BOP'19): min over symmetries S of max over model points of
     ‖(R_e·x + t_e) − (R_g·R_s·x + R_g·t_s + t_g)‖ [m]."""
     return float(_sym_point_dists(R_e, t_e, R_g, t_g, pts, syms, "max").min())
 
 
-def mspd(
-    R_e: np.ndarray,
-    t_e: np.ndarray,
-    R_g: np.ndarray,
-    t_g: np.ndarray,
-    K: np.ndarray,
-    pts: np.ndarray,
-    syms: tuple[np.ndarray, np.ndarray],
-) -> float:
+def mspd(R_e: Array, t_e: Array, R_g: Array, t_g: Array, K: Array, pts: Array, syms: Syms) -> float:
     """MSPD (BOP'19): min over symmetries S of max over model points of
     ‖π(K, R_e·x + t_e) − π(K, R_g·R_s·x + R_g·t_s + t_g)‖ [px]."""
     pe = project_pts(pts, K, R_e, t_e)
@@ -177,28 +156,14 @@ def mspd(
     return best
 
 
-def acpd(
-    R_e: np.ndarray,
-    t_e: np.ndarray,
-    R_g: np.ndarray,
-    t_g: np.ndarray,
-    pts: np.ndarray,
-    syms: tuple[np.ndarray, np.ndarray],
-) -> float:
+def acpd(R_e: Array, t_e: Array, R_g: Array, t_g: Array, pts: Array, syms: Syms) -> float:
     """ACPD (Hodaň et al., ECCVW'16, "average corresponding point distance"): ADD minimised over the
     symmetric GT poses, min_s mean_x ‖(R_e·x + t_e) − (R_g·R_s·x + R_g·t_s + t_g)‖ [m].
     With the identity as the only symmetry it equals ADD."""
     return float(_sym_point_dists(R_e, t_e, R_g, t_g, pts, syms, "mean").min())
 
 
-def mcpd(
-    R_e: np.ndarray,
-    t_e: np.ndarray,
-    R_g: np.ndarray,
-    t_g: np.ndarray,
-    pts: np.ndarray,
-    syms: tuple[np.ndarray, np.ndarray],
-) -> float:
+def mcpd(R_e: Array, t_e: Array, R_g: Array, t_g: Array, pts: Array, syms: Syms) -> float:
     """MCPD (Hodaň et al., ECCVW'16, "maximum corresponding point distance"): min_s max_x of the same
     distances as ACPD [m]. It is the same quantity as BOP's MSSD (this function is MSSD under the thesis's name).
     """
@@ -208,17 +173,17 @@ def mcpd(
 # --- silhouettes (IoU) ------------------------------------------------------------------------------------
 
 
-def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+def _signed_volume(vertices: Array, faces: Array) -> float:
     v0, v1, v2 = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
     return float(np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() / 6.0)
 
 
 def silhouette_polygon(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    K: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
+    vertices: Array,
+    faces: Array,
+    K: Array,
+    R: Array,
+    t: Array,
     min_z: float = 1e-6,
     method: str = "arrangement",
 ):
@@ -266,7 +231,7 @@ def silhouette_polygon(
     return shapely.union_all(polys)
 
 
-def _silhouette_by_arrangement(uv: np.ndarray, front_faces: np.ndarray, triangles: np.ndarray):
+def _silhouette_by_arrangement(uv: Array, front_faces: Array, triangles: Array):
     edges = np.sort(
         np.concatenate([front_faces[:, [0, 1]], front_faces[:, [1, 2]], front_faces[:, [2, 0]]]), axis=1
     )
@@ -284,13 +249,7 @@ def _silhouette_by_arrangement(uv: np.ndarray, front_faces: np.ndarray, triangle
 
 
 def iou_silhouette(
-    R_e: np.ndarray,
-    t_e: np.ndarray,
-    R_g: np.ndarray,
-    t_g: np.ndarray,
-    K: np.ndarray,
-    vertices: np.ndarray,
-    faces: np.ndarray,
+    R_e: Array, t_e: Array, R_g: Array, t_g: Array, K: Array, vertices: Array, faces: Array
 ) -> float:
     """IoU of the projected silhouettes, area(S_e ∩ S_g) / area(S_e ∪ S_g), exact polygon areas in px²
     (shapely, front-facing triangles of the mesh; see `silhouette_polygon`). 0 when both are empty."""
@@ -309,14 +268,8 @@ def iou_polygons(a, b) -> float:
 
 
 def render_depth(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    K: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
-    width: int,
-    height: int,
-) -> np.ndarray:
+    vertices: Array, faces: Array, K: Array, R: Array, t: Array, width: int, height: int
+) -> Array:
     """Depth image [height, width] float64 (z in metres, 0 where the model is not seen) of the posed mesh.
 
     One ray per pixel centre (u, v) = (col, row) through K⁻¹·(u, v, 1), first hit (Embree through trimesh
@@ -357,7 +310,7 @@ def render_depth(
     return depth
 
 
-def depth_to_dist(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+def depth_to_dist(depth: Array, K: Array) -> Array:
     """Distance image: ‖X‖ of the 3D point seen at each pixel centre, from the depth z (0 stays 0).
     dist = z·sqrt(((u − cx)/fx)² + ((v − cy)/fy)² + 1)."""
     h, w = depth.shape
@@ -369,10 +322,10 @@ def depth_to_dist(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def vsd_from_depth(
-    depth_test: np.ndarray,
-    depth_est: np.ndarray,
-    depth_gt: np.ndarray,
-    K: np.ndarray,
+    depth_test: Array,
+    depth_est: Array,
+    depth_gt: Array,
+    K: Array,
     delta: float,
     taus,
     normalized_by_diameter: bool = True,
@@ -418,18 +371,18 @@ def vsd_from_depth(
 
 
 def vsd(
-    R_e: np.ndarray,
-    t_e: np.ndarray,
-    R_g: np.ndarray,
-    t_g: np.ndarray,
-    depth_test: np.ndarray,
-    K: np.ndarray,
+    R_e: Array,
+    t_e: Array,
+    R_g: Array,
+    t_g: Array,
+    depth_test: Array,
+    K: Array,
     delta: float,
     taus,
     normalized_by_diameter: bool,
     diameter: float,
-    vertices: np.ndarray,
-    faces: np.ndarray,
+    vertices: Array,
+    faces: Array,
     cost_type: str = "step",
 ) -> list[float]:
     """VSD of an estimate against the GT in a test depth image (metres; BOP'19: δ = 0.015 m, τ = 0.05..0.5·d).
@@ -445,7 +398,7 @@ def vsd(
     )
 
 
-def model_diameter(pts: np.ndarray) -> float:
+def model_diameter(pts: Array) -> float:
     """Largest distance between two model points (BOP's `diameter`), computed on the convex hull."""
     from scipy.spatial import ConvexHull
     from scipy.spatial.distance import pdist

@@ -21,8 +21,10 @@ Attributes of every model: config (its dataclass), num_keypoints, in_channels, s
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -102,16 +104,8 @@ def widen_first_conv(conv: nn.Conv2d, extra: int) -> nn.Conv2d:
 
     With pretrained weights the response to the RGB channels is unchanged at initialisation.
     """
-    new = nn.Conv2d(
-        conv.in_channels + extra,
-        conv.out_channels,
-        conv.kernel_size,
-        stride=conv.stride,
-        padding=conv.padding,
-        dilation=conv.dilation,
-        groups=conv.groups,
-        bias=conv.bias is not None,
-    )
+    geometry = {k: getattr(conv, k) for k in ("kernel_size", "stride", "padding", "dilation", "groups")}
+    new = nn.Conv2d(conv.in_channels + extra, conv.out_channels, bias=conv.bias is not None, **geometry)
     with torch.no_grad():
         new.weight.zero_()
         new.weight[:, : conv.in_channels] = conv.weight
@@ -222,3 +216,131 @@ class HeatmapHead(nn.Module):
 
     def forward(self, f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         return self.heat(f), (self.logvar(f) if self.logvar is not None else None)
+
+
+def heatmap_outputs(heatmaps: list[torch.Tensor], logvar: torch.Tensor | None) -> dict:
+    """The outputs dict of a heatmap model: {"heatmaps": [...]}, plus "logvar" when the model has that head."""
+    out: dict = {"heatmaps": heatmaps}
+    if logvar is not None:
+        out["logvar"] = logvar
+    return out
+
+
+def image_hw(x: torch.Tensor) -> tuple[int, int]:
+    """(H, W) of an input batch, as the prefix states carry it."""
+    return int(x.shape[-2]), int(x.shape[-1])
+
+
+def resnet_trunk(
+    arch: str, pretrained: bool, extra_channels: int, **kwargs: Any
+) -> tuple[nn.Sequential, int]:
+    """torchvision's ResNet `arch` from conv1 to layer4 as one Sequential, and the width of its pooled output.
+
+    `extra_channels` > 0 widens conv1 by that many zero-init input channels (widen_first_conv); `kwargs` go to the
+    torchvision constructor (e.g. replace_stride_with_dilation). Pretrained weights are ImageNet's ("DEFAULT").
+    """
+    import torchvision  # here, not at module level: the model zoo costs seconds to import
+
+    net = getattr(torchvision.models, arch)(weights="DEFAULT" if pretrained else None, **kwargs)
+    if extra_channels:
+        net.conv1 = widen_first_conv(net.conv1, extra_channels)
+    trunk = nn.Sequential(
+        net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4
+    )
+    return trunk, net.fc.in_features
+
+
+# --- the shared model skeleton ------------------------------------------------------------------------------
+
+
+class KeylocNet(nn.Module):
+    """Base of the keyloc networks: the attributes every model has and forward = forward_suffix(forward_prefix).
+
+    Subclasses define forward_prefix and forward_suffix (see the module doc). The base registers no modules, so
+    it adds nothing to a model's state_dict.
+    """
+
+    def __init__(self, cfg: Any, stride: int) -> None:
+        super().__init__()
+        self.config = cfg
+        self.num_keypoints = cfg.num_keypoints
+        self.uses_priors = bool(cfg.prior_channels)
+        self.in_channels = 3 + (cfg.num_keypoints if self.uses_priors else 0)
+        self.stride = stride
+
+    def forward(self, x: torch.Tensor) -> dict:
+        return self.forward_suffix(self.forward_prefix(x))
+
+
+def upsampling_steps(output_stride: int, decoder_features: tuple, encoder_stride: int) -> int:
+    """The number of x2 upsamplings from an encoder at 1/encoder_stride to output_stride (a config check: a
+    power of two up to encoder_stride, and enough decoder widths)."""
+    allowed = [2**i for i in range(int(math.log2(encoder_stride)) + 1)]
+    if output_stride not in allowed:
+        raise ValueError(f"output_stride must be one of {', '.join(map(str, allowed))}")
+    n = int(math.log2(encoder_stride // output_stride))
+    if len(decoder_features) < max(n, 1):
+        raise ValueError(f"decoder_features needs at least {max(n, 1)} widths")
+    return n
+
+
+@dataclass(frozen=True)
+class UpsamplingConfig:
+    """The config fields of an UpsamplingHeatmapNet (the subclass sets name, decoder_features, encoder_stride)."""
+
+    name: str = ""
+    num_keypoints: int = 8
+    output_stride: int = 4
+    decoder_features: tuple = ()  # widths of the upsampling blocks (first ones used)
+    pretrained: bool = False  # ImageNet weights for the encoder; never downloaded in tests
+    dropout_p: float = 0.1
+    prior_channels: bool = False
+    logvar_head: bool = False
+
+    encoder_stride: ClassVar[int] = 8
+
+    def __post_init__(self) -> None:
+        upsampling_steps(self.output_stride, self.decoder_features, self.encoder_stride)
+
+
+class UpsamplingHeatmapNet(KeylocNet):
+    """An encoder at 1/encoder_stride (of the UpsamplingConfig) of the input, then an upsampling decoder: blocks of conv3x3-BN-ReLU, the
+    first n_up of them followed by x2 bilinear upsampling (to output_stride), and a HeatmapHead.
+
+    The subclass builds `self.encoder` and its encoder-output MCDropout, then calls add_decoder; its
+    forward_suffix applies that dropout and returns self.decode(x, state["hw"]).
+    """
+
+    def forward_prefix(self, x: torch.Tensor) -> dict:
+        return {"f": self.encoder(x), "hw": image_hw(x)}
+
+    def add_decoder(self, cin: int, mid_dropout: bool) -> None:
+        """self.blocks (and with mid_dropout self.drops: an MCDropout after every block but the last), self.head."""
+        cfg = self.config
+        n_up = upsampling_steps(cfg.output_stride, cfg.decoder_features, cfg.encoder_stride)
+        widths = list(cfg.decoder_features[: max(n_up, 1)])
+        blocks, drops = [], []
+        for i, c in enumerate(widths):
+            blocks.append(conv_bn_relu(cin, c))
+            drops.append(MCDropout(cfg.dropout_p) if i < len(widths) - 1 else nn.Identity())
+            cin = c
+        self.n_up = n_up
+        self.mid_dropout = mid_dropout
+        self.blocks = nn.ModuleList(blocks)
+        if mid_dropout:
+            self.drops = nn.ModuleList(drops)
+        self.head = HeatmapHead(cin, self.num_keypoints, cfg.logvar_head)
+        default_init(self.blocks)
+
+    def decode(self, x: torch.Tensor, hw: tuple[int, int]) -> dict:
+        h, w = hw
+        s = self.config.encoder_stride
+        for i, block in enumerate(self.blocks):
+            x = block(x)
+            if i < self.n_up:
+                size = (h // s * 2 ** (i + 1), w // s * 2 ** (i + 1))
+                x = F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+            if self.mid_dropout:
+                x = self.drops[i](x)
+        heat, logvar = self.head(x)
+        return heatmap_outputs([heat], logvar)

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .common import MCDropout, default_init, register_model
+from .common import KeylocNet, MCDropout, default_init, register_model
 
 
 @dataclass(frozen=True)
@@ -72,16 +72,11 @@ def _fuse(c: int) -> nn.Sequential:
 
 
 @register_model("cropnet", CropNetConfig)
-class CropNet(nn.Module):
+class CropNet(KeylocNet):
     loss_kind = "ce_l1"
 
     def __init__(self, cfg: CropNetConfig) -> None:
-        super().__init__()
-        self.config = cfg
-        self.num_keypoints = cfg.num_keypoints
-        self.uses_priors = bool(cfg.prior_channels)
-        self.in_channels = 3 + (cfg.num_keypoints if cfg.prior_channels else 0)
-        self.stride = cfg.out_stride
+        super().__init__(cfg, stride=cfg.out_stride)
         self.stem = nn.Sequential(
             nn.Conv2d(self.in_channels, cfg.stem, 3, 2, 1, bias=False),
             nn.BatchNorm2d(cfg.stem),
@@ -127,6 +122,3 @@ class CropNet(nn.Module):
 
     def forward_suffix(self, state: dict) -> dict:
         return {"heatmaps": [self.head(self.dropout(state["features"]))]}
-
-    def forward(self, x: torch.Tensor) -> dict:
-        return self.forward_suffix(self.forward_prefix(x))

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .common import HeatmapHead, MCDropout, default_init, register_model
+from .common import HeatmapHead, KeylocNet, MCDropout, default_init, heatmap_outputs, register_model
 
 
 @dataclass(frozen=True)
@@ -106,16 +106,12 @@ class Hourglass(nn.Module):
 
 
 @register_model("hourglass", HourglassConfig)
-class HourglassNet(nn.Module):
+class HourglassNet(KeylocNet):
     loss_kind = "mse"
 
     def __init__(self, cfg: HourglassConfig) -> None:
-        super().__init__()
-        self.config = cfg
-        self.num_keypoints = k = cfg.num_keypoints
-        self.uses_priors = bool(cfg.prior_channels)
-        self.in_channels = 3 + (k if self.uses_priors else 0)
-        self.stride = 4
+        super().__init__(cfg, stride=4)
+        k = self.num_keypoints
         f = cfg.features
         c1 = max(f // 4, 16)
         c2 = max(f // 2, 16)
@@ -169,10 +165,4 @@ class HourglassNet(nn.Module):
             heatmaps.append(heat)
             if i < len(self.hgs) - 1:
                 x = x + self.merge_feat[i](feat) + self.merge_heat[i](heat)
-        out = {"heatmaps": heatmaps}
-        if logvar is not None:
-            out["logvar"] = logvar
-        return out
-
-    def forward(self, x: torch.Tensor) -> dict:
-        return self.forward_suffix(self.forward_prefix(x))
+        return heatmap_outputs(heatmaps, logvar)

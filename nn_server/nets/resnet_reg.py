@@ -11,10 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torchvision
 from torch import nn
 
-from .common import MCDropout, register_model, widen_first_conv
+from .common import KeylocNet, MCDropout, image_hw, register_model, resnet_trunk
 
 ARCHS = ("resnet18", "resnet34", "resnet50")
 
@@ -36,37 +35,24 @@ class ResNetRegConfig:
 
 
 @register_model("resnet_reg", ResNetRegConfig)
-class ResNetRegression(nn.Module):
+class ResNetRegression(KeylocNet):
     loss_kind = "coord_mse"
 
     def __init__(self, cfg: ResNetRegConfig) -> None:
-        super().__init__()
-        self.config = cfg
-        self.num_keypoints = k = cfg.num_keypoints
-        self.uses_priors = bool(cfg.prior_channels)
-        self.in_channels = 3 + (k if self.uses_priors else 0)
-        self.stride = 1  # coordinates are continuous; no heatmap grid
-        weights = "DEFAULT" if cfg.pretrained else None
-        net = getattr(torchvision.models, cfg.arch)(weights=weights)
-        if self.uses_priors:
-            net.conv1 = widen_first_conv(net.conv1, k)
-        self.trunk = nn.Sequential(
-            net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4
-        )
+        super().__init__(cfg, stride=1)  # coordinates are continuous; no heatmap grid
+        k = self.num_keypoints
+        self.trunk, width = resnet_trunk(cfg.arch, cfg.pretrained, k if self.uses_priors else 0)
         self.dropout = MCDropout(cfg.dropout_p)
-        self.fc = nn.Linear(net.fc.in_features, 2 * k)
+        self.fc = nn.Linear(width, 2 * k)
         nn.init.normal_(self.fc.weight, std=1e-3)
         nn.init.constant_(self.fc.bias, 0.5)  # start at the image centre
 
     def forward_prefix(self, x: torch.Tensor) -> dict:
         f = self.trunk(x)
-        return {"f": torch.flatten(f.mean(dim=(2, 3)), 1), "hw": (int(x.shape[-2]), int(x.shape[-1]))}
+        return {"f": torch.flatten(f.mean(dim=(2, 3)), 1), "hw": image_hw(x)}
 
     def forward_suffix(self, state: dict) -> dict:
         c = self.fc(self.dropout(state["f"])).view(-1, self.num_keypoints, 2)
         h, w = state["hw"]
         scale = torch.tensor([w, h], dtype=c.dtype, device=c.device)
         return {"heatmaps": [], "uv": c * scale - 0.5, "coords01": c}
-
-    def forward(self, x: torch.Tensor) -> dict:
-        return self.forward_suffix(self.forward_prefix(x))
