@@ -137,6 +137,7 @@ def untrained_two_stage(overrides: dict | None = None):
 
     from clients.predictor import KeypointSet
     from keyloc.camera import Camera
+    from keyloc.pixels import intrinsics
     from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
 
     xyz = np.array([[x, y, z] for x in (-0.04, 0.04) for y in (-0.025, 0.025) for z in (-0.015, 0.015)])
@@ -145,7 +146,7 @@ def untrained_two_stage(overrides: dict | None = None):
     model = TwoStage(cfg, names, "0" * 64, xyz, ObjectGeometry(0.1, [0.0, 0.0, 0.0], 0.05, xyz.tolist()))
     rng = np.random.default_rng(0)
     image = cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), (7, 7), 2)
-    camera = Camera(K=[[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]], width=640, height=480)
+    camera = Camera(K=intrinsics(600.0, 600.0, 319.5, 239.5), width=640, height=480)
     return model, KeypointSet(names, xyz, "0" * 64, None, 1.0), image, camera
 
 

@@ -42,6 +42,7 @@ def make_inputs(tmp: Path, n_kp: int = 8):
 
     from keyloc.keypoints import Keypoint, KeypointSet, MeshRef, save_keypoints
     from keyloc.mesh import load_mesh
+    from keyloc.pixels import intrinsics
     from nn_server.trainer import Trainer
 
     torch.set_num_threads(1)
@@ -61,7 +62,7 @@ def make_inputs(tmp: Path, n_kp: int = 8):
     rng = np.random.default_rng(0)
     img = cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8), (7, 7), 2)
     cv2.imwrite(str(tmp / "image.png"), img)
-    K = [[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]]
+    K = intrinsics(600.0, 600.0, 319.5, 239.5).tolist()
     (tmp / "cam.json").write_text(json.dumps({"K": K, "width": 640, "height": 480}))
     return tmp / "model.pt", tmp / "kp.json", tmp / "image.png", tmp / "cam.json"
 

@@ -22,8 +22,9 @@ import trimesh
 from _common import emit
 
 from keyloc.generate.raycast import camera_rays_model, raycast
+from keyloc.pixels import intrinsics
 
-K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+K = intrinsics(572.4, 573.6, 325.3, 242.0)  # LM-O's Kinect
 R = np.eye(3)
 T = np.array([0.0, 0.0, 0.5])
 

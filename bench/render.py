@@ -26,10 +26,11 @@ pyrender = gl.import_pyrender()
 import trimesh  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from keyloc.pixels import intrinsics  # noqa: E402
 from keyloc.render.renderer import Renderer, SceneObject  # noqa: E402
 
 W, H = 640, 480
-K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+K = intrinsics(572.4, 573.6, 325.3, 242.0)  # LM-O's Kinect
 
 
 def textured_sphere(faces: int) -> trimesh.Trimesh:

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from keyloc.geometry import uniform_rotation  # noqa: F401  (re-exported)
+from keyloc.pixels import intrinsics
 
 ROTATION_MODES = ("so3", "bounds", "upright")
 BACKGROUND_MODES = ("procedural", "photos", "mixed")
@@ -403,9 +404,7 @@ def _sample_K(config: RandomizationConfig, rng: np.random.Generator) -> np.ndarr
     pj = config.principal_jitter_px
     dcx = _u(rng, (-pj, pj)) if pj > 0 else 0.0
     dcy = _u(rng, (-pj, pj)) if pj > 0 else 0.0
-    return np.array(
-        [[config.fx * s, 0.0, config.cx + dcx], [0.0, config.fy * s, config.cy + dcy], [0.0, 0.0, 1.0]]
-    )
+    return intrinsics(config.fx * s, config.fy * s, config.cx + dcx, config.cy + dcy)
 
 
 def _sample_rotation(config: RandomizationConfig, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
