@@ -165,13 +165,14 @@ def seed_keypoints(scene, mesh_path: Path, camera, out: Path, n: int, seed: int,
     from clients.demo_report import keypoints_figure
     from clients.predictor import load_keypoint_set
 
-    mesh_info, _ = scene.call("load_mesh", {"path": str(mesh_path), "units": "auto"}, timeout_s=120)
+    mesh_info = scene.load_mesh(path=str(mesh_path), units="auto", timeout_s=120)
     mesh_id = mesh_info["mesh_id"]
     kp_path, surf_path = out / "keypoints_fps.json", out / "keypoints_surf.json"
     seeded = {}
     for method, path in (("fps", kp_path), ("surf", surf_path)):
-        args = {"mesh_id": mesh_id, "method": method, "n": n, "seed": seed, "out": str(path)}
-        seeded[method], _ = scene.call("seed", args, timeout_s=300)
+        seeded[method] = scene.seed(
+            mesh_id=mesh_id, method=method, n=n, seed=seed, out=str(path), timeout_s=300
+        )
         for w in seeded[method].get("warnings") or []:
             log(f"seed {method}: {w}")
     keypoints = load_keypoint_set(kp_path)
@@ -211,21 +212,21 @@ def train(nn, args, lm, kp_path: Path, model_path: Path, pool_dir: Path, net: di
     from clients.stream import two_stage_config
 
     kp_json = json.loads(kp_path.read_text())
-    nn.call("load", {"config": two_stage_config(kp_json, lm, net["two_stage"], args.seed)}, timeout_s=120)
+    nn.load(config=two_stage_config(kp_json, lm, net["two_stage"], args.seed), timeout_s=120)
     # the localiser stops first; then the keypoint stage takes the cores the scene services leave idle
-    start = {
-        "source": "pool",
-        "pool": str(pool_dir),
-        "minutes": float(args.minutes),
-        "threads": os.cpu_count() or 1,
-    }
-    if args.backgrounds:
-        start["backgrounds"] = str(Path(args.backgrounds).resolve())
-    nn.call("train_start", start, timeout_s=120, wait_busy_s=60)
+    nn.train_start(
+        source="pool",
+        pool=str(pool_dir),
+        minutes=float(args.minutes),
+        threads=os.cpu_count() or 1,
+        backgrounds=str(Path(args.backgrounds).resolve()) if args.backgrounds else None,
+        timeout_s=120,
+        wait_busy_s=60,
+    )
     last = 0.0
     while True:
         time.sleep(1.0)
-        st, _ = nn.call("train_status", {}, timeout_s=10)
+        st = nn.train_status(timeout_s=10)
         if st.get("error"):
             raise RuntimeError(f"training failed on the NN service: {st['error']}")
         now = time.monotonic()
@@ -242,7 +243,7 @@ def train(nn, args, lm, kp_path: Path, model_path: Path, pool_dir: Path, net: di
             break
     if not args.no_progress:
         sys.stderr.write("\n")
-    nn.call("save", {"path": str(model_path)}, timeout_s=120, wait_busy_s=60)
+    nn.save(path=str(model_path), timeout_s=120, wait_busy_s=60)
     log(
         "trained: "
         + ", ".join(
@@ -331,7 +332,8 @@ def run(args) -> int:
     from keyloc.camera import load_camera
     from keyloc.control.generate import GenerateError
     from keyloc.mesh import load_mesh
-    from protocol.client import Client, RemoteError, ServiceTimeout
+    from protocol.client import RemoteError, ServiceTimeout
+    from protocol.typed import NNClient, SceneClient
 
     from .cmd_pool import PoolRenderError
     from .demo_report import demo_numbers, report_markdown, summary_table, write_outputs
@@ -351,7 +353,7 @@ def run(args) -> int:
         with _services(args, log) as (scene_eps, nn_ep):
             log.step("services")
             log(f"services: nn {nn_ep}, scene {' '.join(scene_eps)}")
-            with Client(scene_eps[0], name="keyloc-demo") as scene:
+            with SceneClient(scene_eps[0], name="keyloc-demo") as scene:
                 kp_path, surf_path, keypoints, surf_source = seed_keypoints(
                     scene, mesh_path, camera, out, args.keypoints, args.seed, log
                 )
@@ -361,7 +363,7 @@ def run(args) -> int:
             )
             log.step("render")
             lm = load_mesh(mesh_path, "auto")
-            with Client(nn_ep, name="keyloc-demo") as nn:
+            with NNClient(nn_ep, name="keyloc-demo") as nn:
                 status = train(nn, args, lm, kp_path, model_path, out / "pool", net, log)
             log.step("train")
             chosen = validate(

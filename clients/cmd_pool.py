@@ -183,23 +183,20 @@ def _render_shards(
 def _serve(ep: str, shared: _Shards, mesh: str, units: str, args_base: dict) -> None:
     """One thread: load the mesh on the scene service at ep, then render shards from the queue until it is
     empty or the service stops answering."""
-    from protocol.client import Client
     from protocol.errors import RemoteError, ServiceTimeout
+    from protocol.typed import SceneClient
 
-    c = Client(ep, name="keyloc-pool")
+    c = SceneClient(ep, name="keyloc-pool")
     try:
-        res, _ = c.call("load_mesh", {"path": str(Path(mesh).resolve()), "units": units}, timeout_s=120)
+        res = c.load_mesh(path=str(Path(mesh).resolve()), units=units, timeout_s=120)
         while True:
             try:
                 shards = shared.work.get_nowait()
             except queue.Empty:
                 return
             try:
-                r, _ = c.call(
-                    "render_pool",
-                    {**args_base, "mesh_id": res["mesh_id"], "shards": shards},
-                    timeout_s=600,
-                    wait_busy_s=600,
+                r, _ = c.render_pool(
+                    **args_base, mesh_id=res["mesh_id"], shards=shards, timeout_s=600, wait_busy_s=600
                 )
             except ServiceTimeout as e:
                 shared.work.put(shards)  # another service takes them

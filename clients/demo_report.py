@@ -34,31 +34,23 @@ def keypoints_figure(scene, mesh_id: str, camera, sets: dict, path: Path) -> Pat
         a = np.asarray(axis) / np.linalg.norm(axis)
         R = axis_angle_to_matrix(a, angle)
         t = np.array([0.0, 0.0, 0.32])
-        args = {
-            "mesh_id": mesh_id,
-            "R": R.tolist(),
-            "t": t.tolist(),
-            "K": K.tolist(),
-            "width": camera.width,
-            "height": camera.height,
-            "options": {"ambient": [0.5, 0.5, 0.5], "bg_color": [235, 235, 235], "antialias": True},
-        }
-        _, bufs = scene.call("render", args, timeout_s=60)
+        pose = {"mesh_id": mesh_id, "R": R.tolist(), "t": t.tolist(), "K": K.tolist()}
+        _, bufs = scene.render(
+            **pose,
+            width=camera.width,
+            height=camera.height,
+            options={"ambient": [0.5, 0.5, 0.5], "bg_color": [235, 235, 235], "antialias": True},
+            timeout_s=60,
+        )
         img = np.ascontiguousarray(bufs["rgb"]).copy()
         for (_name, xyz), colour, marker in zip(
             sets.items(), ((220, 30, 30), (20, 90, 230)), (cv2.MARKER_SQUARE, cv2.MARKER_TILTED_CROSS)
         ):
-            res, pbufs = scene.call(
-                "project",
-                {
-                    "mesh_id": mesh_id,
-                    "R": R.tolist(),
-                    "t": t.tolist(),
-                    "K": K.tolist(),
-                    "width": camera.width,
-                    "height": camera.height,
-                },
-                {"points": np.ascontiguousarray(xyz, np.float64)},
+            res, pbufs = scene.project(
+                **pose,
+                width=camera.width,
+                height=camera.height,
+                points=np.ascontiguousarray(xyz, np.float64),
                 timeout_s=60,
             )
             uv, vis = pbufs["uv"], pbufs["vis"]

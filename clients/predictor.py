@@ -47,8 +47,9 @@ from keyloc.convert.estimate import (  # noqa: F401 (re-exported: the names call
 )
 from keyloc.convert.estimate import failed_pose as _failed_pose
 from keyloc.keypoints import ModelKeypoints, load_model_keypoints
-from protocol.client import Client, RemoteError
+from protocol.client import RemoteError
 from protocol.service import Image
+from protocol.typed import NNClient, SceneClient
 
 DEFAULT_MIN_SCORE = 0.1
 
@@ -128,13 +129,13 @@ class Predictor:
         keypoints: KeypointSet,
         config: PredictConfig | None = None,
     ) -> None:
-        self.scene = Client(scene_ep, name="keyloc-predict")
-        self.nn = Client(nn_ep, name="keyloc-predict")
+        self.scene = SceneClient(scene_ep, name="keyloc-predict")
+        self.nn = NNClient(nn_ep, name="keyloc-predict")
         self.keypoints = keypoints
         self.config = config or PredictConfig()
         self.model_path = str(Path(model_path).resolve())
         self.nn_args: dict = {}  # more predict args for every call (e.g. the two-stage "decoder")
-        self.model_info, _ = self.nn.call("load", {"path": self.model_path})
+        self.model_info = self.nn.load(path=self.model_path)
         info = self.model_info.get("model") or {}
         self.two_stage = info.get("kind") == "two_stage"
         self.hull = np.asarray(info["geometry"]["hull_m"], np.float64) if self.two_stage else None
@@ -188,13 +189,15 @@ class Predictor:
         if self.config.encoding not in ("raw", "png", "jpeg"):
             raise ValueError(f"image encoding must be raw, png or jpeg, got {self.config.encoding!r}")
         img = np.ascontiguousarray(image)
-        bufs: dict = {"image": img if self.config.encoding == "raw" else Image(img, self.config.encoding)}
+        priors: dict = {}
         if prior_uv is not None:
-            bufs["prior_uv"] = np.ascontiguousarray(prior_uv, dtype=np.float64)
-            bufs["prior_valid"] = np.ascontiguousarray(
+            priors["prior_uv"] = np.ascontiguousarray(prior_uv, dtype=np.float64)
+            priors["prior_valid"] = np.ascontiguousarray(
                 np.ones(len(prior_uv), bool) if prior_valid is None else prior_valid, dtype=bool
             )
-        result, _ = self.nn.call("predict", args, bufs)
+        result, _ = self.nn.predict(
+            image=img if self.config.encoding == "raw" else Image(img, self.config.encoding), **priors, **args
+        )
         n = len(self.keypoints.names)
         if result.get("found") is False:
             return result  # the localiser found no object: no keypoints, reason given
@@ -209,14 +212,17 @@ class Predictor:
     ) -> dict:
         """solve_pnp on the used keypoints (scene service); inliers mapped back to full-list indices."""
         spec = spec or self.config.pnp
-        args = {**spec.args(), "K": np.asarray(K, np.float64).tolist()}
-        bufs = {"xyz": self.keypoints.xyz[used], "uv": uv[used]}
-        floored = 0
+        c, floored = None, 0
         if np.all(np.isfinite(cov[used])):
             c, floored = floor_covariances(cov[used])
-            bufs["cov"] = c
         try:
-            pose, _ = self.scene.call("solve_pnp", args, bufs)
+            pose = self.scene.solve_pnp(
+                **spec.args(),
+                K=np.asarray(K, np.float64).tolist(),
+                xyz=self.keypoints.xyz[used],
+                uv=uv[used],
+                cov=c,
+            )
         except RemoteError as e:
             if e.code != "not_enough_keypoints":
                 raise

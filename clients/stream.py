@@ -199,7 +199,7 @@ def stream(opts: StreamOptions) -> dict:
 def _make_model(nn, opts: StreamOptions, out: Path, lm, kp_json: dict) -> bool:
     """Load the checkpoint at out (resume; True) or a fresh model (False) on the NN service."""
     if out.exists():
-        nn.call("load", {"path": str(out.resolve())}, wait_busy_s=60.0, timeout_s=120.0)
+        nn.load(path=str(out.resolve()), wait_busy_s=60.0, timeout_s=120.0)
         return True
     if opts.kind == "view":
         config = two_stage_config(kp_json, lm, opts.two_stage, opts.seed)
@@ -214,16 +214,16 @@ def _make_model(nn, opts: StreamOptions, out: Path, lm, kp_json: dict) -> bool:
         )
         if "stream" in ta:
             config["stream"] = ta["stream"]
-    nn.call("load", {"config": config}, wait_busy_s=60.0, timeout_s=120.0)
+    nn.load(config=config, wait_busy_s=60.0, timeout_s=120.0)
     return False
 
 
 def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dict, cfg) -> dict:
-    from protocol.client import Client
+    from protocol.typed import NNClient, SceneClient
 
     out = Path(opts.out)
     loss_png = Path(opts.loss_png) if opts.loss_png else out.with_suffix(".loss.png")
-    nn = Client(nn_ep, name="keyloc-stream")
+    nn = NNClient(nn_ep, name="keyloc-stream")
     summary: dict = {
         "out": str(out),
         "loss_png": str(loss_png),
@@ -242,7 +242,8 @@ def _run(opts: StreamOptions, nn_ep: str, scene_eps: list[str], lm, kp_json: dic
     resumed = _start_stream(nn, nn_ep, opts, out, lm, kp_json, cfg)
     feed_ep = opts.nn_for_scene or nn_ep
     feeders = {
-        ep: {"client": Client(ep, name="keyloc-stream"), "alive": False, "ever": False} for ep in scene_eps
+        ep: {"client": SceneClient(ep, name="keyloc-stream"), "alive": False, "ever": False}
+        for ep in scene_eps
     }
     for ep in scene_eps:
         if not _feed(feeders, ep, feed_ep, say):
@@ -287,19 +288,20 @@ def _start_stream(nn, nn_ep: str, opts: StreamOptions, out: Path, lm, kp_json: d
 
     try:
         resumed = _make_model(nn, opts, out, lm, kp_json)
-        start_args: dict = {
-            "source": "stream",
-            "job": stream_job(opts, lm, kp_json, cfg),
-            "ring_capacity": opts.ring_capacity,
-            "min_fill": opts.min_fill,
-            "lease_timeout_s": opts.lease_timeout_s,
-            "minutes": opts.minutes if opts.minutes is not None else 7 * 24 * 60,
-        }
-        if opts.frames is not None:
-            start_args["frames"] = int(opts.frames)
-        if opts.backgrounds and opts.kind == "view":
-            start_args["backgrounds"] = str(Path(opts.backgrounds).resolve())
-        nn.call("train_start", start_args, wait_busy_s=60.0, timeout_s=120.0)
+        nn.train_start(
+            source="stream",
+            job=stream_job(opts, lm, kp_json, cfg),
+            ring_capacity=opts.ring_capacity,
+            min_fill=opts.min_fill,
+            lease_timeout_s=opts.lease_timeout_s,
+            minutes=opts.minutes if opts.minutes is not None else 7 * 24 * 60,
+            frames=int(opts.frames) if opts.frames is not None else None,
+            backgrounds=str(Path(opts.backgrounds).resolve())
+            if opts.backgrounds and opts.kind == "view"
+            else None,
+            wait_busy_s=60.0,
+            timeout_s=120.0,
+        )
     except (RemoteError, ServiceTimeout) as e:
         nn.close()
         raise StreamError(f"the NN service at {nn_ep} could not start the stream: {e}") from None
@@ -313,7 +315,7 @@ def _feed(feeders: dict, ep: str, feed_ep: str, say: Callable[[str], None]) -> b
 
     f = feeders[ep]
     try:
-        f["client"].call("feed", {"action": "start", "nn": feed_ep, "name": ep}, timeout_s=3.0, retries=1)
+        f["client"].feed(action="start", nn=feed_ep, name=ep, timeout_s=3.0, retries=1)
     except (ServiceTimeout, RemoteError):
         return False
     if f["ever"] and not f["alive"]:
@@ -327,7 +329,7 @@ class _Watch:
     """What the watch loop of a running stream reads and updates."""
 
     opts: StreamOptions
-    nn: object  # protocol.client.Client of the NN service
+    nn: object  # protocol.typed.NNClient of the NN service
     nn_ep: str
     out: Path
     feeders: dict  # endpoint -> {"client", "alive", "ever"}
@@ -396,7 +398,7 @@ def _poll_status(w: _Watch, now: float) -> tuple[bool, str | None]:
     try:
         # as for the save below: no poll waits past the silence budget
         left_s = max(0.5, min(2.0, _silence_left_s(w)))
-        w.status, _ = w.nn.call("train_status", {}, timeout_s=left_s, retries=1)
+        w.status = w.nn.train_status(timeout_s=left_s, retries=1)
         w.nn_ok_at = time.monotonic()
     except ServiceTimeout:
         if time.monotonic() - w.nn_ok_at > opts.dead_after_s:
@@ -428,7 +430,7 @@ def _ping_feeders(w: _Watch) -> None:
     for ep, f in w.feeders.items():
         ok = True
         try:
-            st, _ = f["client"].call("feed", {"action": "status"}, timeout_s=1.0, retries=1)
+            st = f["client"].feed(action="status", timeout_s=1.0, retries=1)
             ok = bool(st.get("feeding"))
         except (ServiceTimeout, RemoteError):
             ok = False
@@ -452,13 +454,7 @@ def _save_during_stream(w: _Watch) -> str | None:
         # The save waits only for what is left of the silence budget, so a service that died just
         # before it is reported dead_after_s after its last answer, not dead_after_s after the save
         left_s = max(1.0, _silence_left_s(w))
-        res, _ = w.nn.call(
-            "save",
-            {"path": str(w.out.resolve())},
-            wait_busy_s=30.0,
-            timeout_s=left_s,
-            retries=1,
-        )
+        res = w.nn.save(path=str(w.out.resolve()), wait_busy_s=30.0, timeout_s=left_s, retries=1)
         w.saved_step = res.get("step")
         w.nn_ok_at = time.monotonic()
     except ServiceTimeout:
@@ -473,7 +469,7 @@ def _stop_feeders(feeders: dict) -> None:
 
     for f in feeders.values():
         try:
-            f["client"].call("feed", {"action": "stop"}, timeout_s=2.0, retries=1)
+            f["client"].feed(action="stop", timeout_s=2.0, retries=1)
         except (ServiceTimeout, RemoteError):
             pass
 
@@ -484,9 +480,9 @@ def _final_save(nn, nn_ep: str, out: Path, feeders: dict) -> tuple[dict | None, 
     from protocol.errors import RemoteError, ServiceTimeout
 
     try:
-        nn.call("train_stop", {}, timeout_s=30.0)
-        status, _ = nn.call("train_status", {}, timeout_s=5.0)
-        res, _ = nn.call("save", {"path": str(out.resolve())}, wait_busy_s=120.0, timeout_s=120.0)
+        nn.train_stop(timeout_s=30.0)
+        status = nn.train_status(timeout_s=5.0)
+        res = nn.save(path=str(out.resolve()), wait_busy_s=120.0, timeout_s=120.0)
     except (ServiceTimeout, RemoteError) as e:
         _close_all(nn, feeders)
         raise StreamError(f"the NN service at {nn_ep} could not save the checkpoint: {e}") from e

@@ -218,10 +218,10 @@ class Feeder:
         }
 
     def _send_loop(self, inflight: queue.Queue, failed: threading.Event) -> None:
-        from protocol.client import Client
         from protocol.errors import RemoteError, ServiceTimeout
+        from protocol.typed import NNClient
 
-        client = Client(self.nn_endpoint, name=f"keyloc-feeder-{os.getpid()}")
+        client = NNClient(self.nn_endpoint, name=f"keyloc-feeder-{os.getpid()}")
         try:
             while True:
                 item = inflight.get()
@@ -230,7 +230,7 @@ class Feeder:
                 args, buffers = item
                 while not self._stop.is_set():
                     try:
-                        res, _ = client.call("train_frame", args, buffers, timeout_s=10.0, retries=2)
+                        res = client.train_frame(**args, **buffers, timeout_s=10.0, retries=2)
                     except ServiceTimeout as e:
                         self.error = f"NN service silent: {e}"
                         failed.set()
@@ -249,10 +249,10 @@ class Feeder:
             client.close()
 
     def _run(self) -> None:
-        from protocol.client import Client
         from protocol.errors import RemoteError, ServiceTimeout
+        from protocol.typed import NNClient
 
-        client = Client(self.nn_endpoint, name=f"keyloc-feeder-{os.getpid()}")
+        client = NNClient(self.nn_endpoint, name=f"keyloc-feeder-{os.getpid()}")
         renderer: JobRenderer | None = None
         inflight: queue.Queue = queue.Queue(maxsize=1)
         failed = threading.Event()
@@ -264,7 +264,7 @@ class Feeder:
                 if failed.is_set():  # the sender lost the NN service: start a fresh sender once it answers
                     self.state = "waiting for the NN service"
                     try:
-                        client.call("ping", timeout_s=1.0, retries=1)
+                        client.ping(timeout_s=1.0, retries=1)
                     except ServiceTimeout:
                         time.sleep(1.0)
                         continue
@@ -273,9 +273,7 @@ class Feeder:
                     sender = threading.Thread(target=self._send_loop, args=(inflight, failed), daemon=True)
                     sender.start()
                 try:
-                    res, _ = client.call(
-                        "lease", {"worker": self.name, "n": self.lease_size, "info": info}, timeout_s=5.0
-                    )
+                    res = client.lease(worker=self.name, n=self.lease_size, info=info, timeout_s=5.0)
                 except ServiceTimeout:
                     self.state = "waiting for the NN service"
                     time.sleep(1.0)

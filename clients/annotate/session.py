@@ -16,6 +16,7 @@ import copy
 import logging
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,8 +35,8 @@ from keyloc.keypoints import (
     validate_against_mesh,
 )
 from keyloc.pixels import VIS_NAMES
-from protocol.client import Client
 from protocol.errors import RemoteError, ServiceTimeout
+from protocol.typed import SceneClient
 
 from .paths import PathRefused, confine, display
 from .view import OrbitView
@@ -111,13 +112,13 @@ class Session:
     _proj: dict = field(default_factory=dict)  # pid -> (uv, vis), valid for _proj_rev
     _proj_rev: int = -1
     _local_mesh: object = None
-    _client: Client | None = None
+    _client: SceneClient | None = None
 
     # ------------------------------------------------------------------------------------------ scene calls
 
-    def client(self) -> Client:
+    def client(self) -> SceneClient:
         if self._client is None:
-            self._client = Client(self.scene_endpoint, retries=self.retries, name="keyloc-annotate")
+            self._client = SceneClient(self.scene_endpoint, retries=self.retries, name="keyloc-annotate")
         return self._client
 
     def close(self) -> None:
@@ -125,10 +126,12 @@ class Session:
             self._client.close()
             self._client = None
 
-    def _call(self, op: str, args: dict, timeout_s: float | None = None, _reloaded: bool = False):
-        """One scene op; a lost server or an op error becomes a UserError with a readable message."""
+    def _call(self, fn: Callable, /, *, timeout_s: float | None = None, _reloaded: bool = False, **args):
+        """One scene op, `fn` its SceneClient method (e.g. SceneClient.render) and args its wire args; a lost
+        server or an op error becomes a UserError with a readable message."""
+        op = fn.__name__
         try:
-            return self.client().call(op, args, timeout_s=timeout_s or self.op_timeout_s)
+            return fn(self.client(), **args, timeout_s=timeout_s or self.op_timeout_s)
         except ServiceTimeout:
             raise UserError(
                 f"The scene server at {self.scene_endpoint} does not answer ({op} timed out). Is it running? "
@@ -145,17 +148,18 @@ class Session:
             ):
                 # the scene server restarted and lost the mesh: load it again, then repeat the op once
                 self._load_mesh()
-                args = {**args, "mesh_id": self.mesh["mesh_id"]}
-                return self._call(op, args, timeout_s, _reloaded=True)
+                args["mesh_id"] = self.mesh["mesh_id"]
+                return self._call(fn, timeout_s=timeout_s, _reloaded=True, **args)
             raise UserError(
                 f"The scene server refused {op}: {e.message}", 502 if e.code == "internal" else 400
             ) from None
 
     def _load_mesh(self) -> None:
         try:
-            self.mesh, _ = self._call(
-                "load_mesh",
-                {"path": self.mesh_path, "units": self.units},
+            self.mesh = self._call(
+                SceneClient.load_mesh,
+                path=self.mesh_path,
+                units=self.units,
                 timeout_s=max(30.0, self.op_timeout_s),
             )
         except UserError as e:
@@ -200,7 +204,7 @@ class Session:
     def _render(self) -> dict:
         v = self.view
         _, bufs = self._call(
-            "render", {**self._pose_args(), "width": v.width, "height": v.height, "options": RENDER_OPTIONS}
+            SceneClient.render, **self._pose_args(), width=v.width, height=v.height, options=RENDER_OPTIONS
         )
         rgb = bufs["rgb"]
         ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
@@ -220,8 +224,11 @@ class Session:
         if not todo:
             return
         res, _ = self._call(
-            "project",
-            {**self._pose_args(), "width": v.width, "height": v.height, "points": [p.xyz for p in todo]},
+            SceneClient.project,
+            **self._pose_args(),
+            width=v.width,
+            height=v.height,
+            points=[p.xyz for p in todo],
         )
         for p, uv, vis in zip(todo, res["uv"], res["vis"]):
             self._proj[p.pid] = (uv, int(vis))
@@ -347,7 +354,7 @@ class Session:
                 )
             if len(self.points) >= MAX_KEYPOINTS:
                 raise UserError(f"at most {MAX_KEYPOINTS} keypoints")
-            res, _ = self._call("raycast", {**self._pose_args(), "uv": [u, v]})
+            res, _ = self._call(SceneClient.raycast, **self._pose_args(), uv=[u, v])
             if not res["hit"]:
                 return self.state(
                     f"No surface at (u, v) = ({u:.2f}, {v:.2f}): the click is off the object. Nothing was added.",
@@ -433,7 +440,7 @@ class Session:
             mode = body.get("mode", "replace")
             if mode not in ("replace", "append"):
                 raise UserError("seed: mode must be replace or append")
-            res, _ = self._call("seed", args, timeout_s=300.0)
+            res = self._call(SceneClient.seed, **args, timeout_s=300.0)
             kps = res["keypoints"]["keypoints"]
             self._snapshot()
             if mode == "replace":
