@@ -13,11 +13,11 @@ DEFAULT_BIND = "tcp://127.0.0.1:5556"
 
 
 def build_service() -> Service:
+    """The service and its state: one ops.NNOps (the served model and the stream bookkeeping), made here and
+    reachable as `svc.nn` (absent where nn_server.ops is not installed)."""
     svc = Service("nn_server", keyloc_version())
     if importlib.util.find_spec("nn_server.ops") is not None:
         ops = importlib.import_module("nn_server.ops")
-        ops.register(svc)
-        extra = getattr(ops, "info_extra", None)
-        if extra is not None:
-            svc.info_extra = extra
+        svc.nn = ops.NNOps()
+        svc.nn.register(svc)  # the ops and info_extra
     return svc

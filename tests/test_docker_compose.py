@@ -59,7 +59,7 @@ def test_compose_command_starts_the_service_and_its_healthcheck_passes(name, mod
 def test_environment_variables_are_ones_the_code_reads():
     code = "\n".join(
         p.read_text()
-        for d in ("protocol", "scene_server", "nn_server", "clients")
+        for d in ("keyloc", "protocol", "scene_server", "nn_server", "clients")
         for p in (REPO / d).rglob("*.py")
     )
     for svc in COMPOSE["services"].values():
