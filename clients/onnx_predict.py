@@ -27,20 +27,15 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.predictor import (
-    COV_FLOOR_PX2,
-    TWO_STAGE_MIN_SCORE,
-    TWO_STAGE_PNP,
-    TWO_STAGE_RANSAC_PX,
-    KeypointSet,
-    PnPSpec,
-    PredictConfig,
-    Predictor,
-    _failed_pose,
-    confidence_params,
-    floor_covariances,
-)
+from clients.predictor import PredictConfig, Predictor
 from keyloc.affine import crop_affine_for_box, crop_to_image, resize_affine, warp
+from keyloc.convert.estimate import (
+    TWO_STAGE_MIN_SCORE,
+    PnPSpec,
+    confidence_params,
+    solve_in_process,
+    two_stage_spec,
+)
 from keyloc.decode import binned_scale, decode_centres, decode_softmax, detection_to_image, softmax_mixture
 from keyloc.formats.onnx import (
     FILES,
@@ -52,6 +47,7 @@ from keyloc.formats.onnx import (
     read_manifest,
     to_nchw,
 )
+from keyloc.keypoints import ModelKeypoints
 
 MAX_PASSES_PER_CALL = 32  # head passes per onnxruntime call: bounds the [t, C, h, w] mask's memory
 
@@ -224,7 +220,7 @@ class OnnxPredictor(Predictor):
     The base class's __init__ is not called: it connects to the two services and loads the model there."""
 
     def __init__(
-        self, model_dir: str | Path, keypoints: KeypointSet, config: PredictConfig | None = None,
+        self, model_dir: str | Path, keypoints: ModelKeypoints, config: PredictConfig | None = None,
         threads: int | None = None, seed: int = 0,
     ) -> None:  # fmt: skip
         self.model = OnnxTwoStage.load(model_dir, threads)
@@ -242,9 +238,10 @@ class OnnxPredictor(Predictor):
             )
         self.keypoints = keypoints
         self.config = config or PredictConfig()
-        if self.config.refine:
-            # Predictor.predict's refine pass computes its box with nn_server.two_stage (torch)
-            raise ValueError("the onnx runtime does not run the refine pass (PredictConfig.refine)")
+        if (
+            self.config.refine is None
+        ):  # the refine pass the checkpoint chose on validation (keyloc_onnx.json)
+            self.config.refine = bool((self.model.manifest.get("pose") or {}).get("refine", False))
         self.model_path = str(self.model.folder.resolve())
         self.nn_args: dict = {}
         self.seed = int(seed)
@@ -252,7 +249,7 @@ class OnnxPredictor(Predictor):
         self.two_stage = True
         self.hull = self.model.hull_m
         if self.config.pnp is None:
-            self.config.pnp = PnPSpec.parse(TWO_STAGE_PNP, TWO_STAGE_RANSAC_PX)
+            self.config.pnp = two_stage_spec()
         if self.config.min_score is None:
             self.config.min_score = TWO_STAGE_MIN_SCORE
         # the caller's parameters, else the export's fitted ones, else the unfitted χ² test (as the service's)
@@ -271,7 +268,7 @@ class OnnxPredictor(Predictor):
         prior_valid: np.ndarray | None = None,
         box: np.ndarray | None = None,
     ) -> dict:
-        """The NN service's two-stage predict result (nn_server/ops_two_stage.handle_predict), computed here.
+        """The NN service's two-stage predict result (nn_server/ops_two_stage.TwoStageModel.predict), computed here.
         Priors are not used (the two-stage estimator has no prior input)."""
         m = self.model
         t = int(self.config.mc) if self.config.mc is not None else 20
@@ -321,27 +318,5 @@ class OnnxPredictor(Predictor):
     def solve(
         self, uv: np.ndarray, cov: np.ndarray, K: np.ndarray, used: np.ndarray, spec: PnPSpec | None = None
     ) -> dict:
-        """solve_pnp on the used keypoints, as the scene service runs it for Predictor.solve."""
-        from keyloc.convert.pnp import PnPError, solve_pnp
-
-        spec = spec or self.config.pnp
-        cov_used = None
-        floored = 0
-        if np.all(np.isfinite(cov[used])):
-            cov_used, floored = floor_covariances(cov[used])
-        try:
-            res = solve_pnp(
-                self.keypoints.xyz[used], uv[used], np.asarray(K, np.float64), method=spec.method,
-                ransac=spec.ransac, ransac_px=spec.ransac_px, refine=spec.refine, cov=cov_used,
-            )  # fmt: skip
-        except PnPError as e:
-            if e.code != "not_enough_keypoints":
-                raise ValueError(f"solve_pnp: {e.message}") from None
-            return _failed_pose(str(spec), [e.message])
-        pose = res.to_json()
-        pose["inliers"] = [int(used[i]) for i in pose["inliers"]]
-        if floored:
-            pose.setdefault("notes", []).append(
-                f"{floored} keypoint covariance(s) were not positive definite; eigenvalues floored at {COV_FLOOR_PX2:.4g} px²"
-            )
-        return pose
+        """solve_pnp on the used keypoints in this process, as the scene service runs it for Predictor.solve."""
+        return solve_in_process(self.keypoints.xyz, K)(uv, cov, used, spec or self.config.pnp)
