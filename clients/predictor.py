@@ -135,10 +135,10 @@ class Predictor:
         self.config = config or PredictConfig()
         self.model_path = str(Path(model_path).resolve())
         self.nn_args: dict = {}  # more predict args for every call (e.g. the two-stage "decoder")
-        self.model_info = self.nn.load(path=self.model_path)
+        self.model_info, loaded = self.nn.load(path=self.model_path)
         info = self.model_info.get("model") or {}
         self.two_stage = info.get("kind") == "two_stage"
-        self.hull = np.asarray(info["geometry"]["hull_m"], np.float64) if self.two_stage else None
+        self.hull = np.asarray(loaded["hull_m"], np.float64) if self.two_stage else None
         if self.config.pnp is None:
             self.config.pnp = (
                 PnPSpec.parse(TWO_STAGE_PNP, TWO_STAGE_RANSAC_PX) if self.two_stage else PnPSpec()

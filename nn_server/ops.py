@@ -415,10 +415,13 @@ def _one_pass_reply(tr: Trainer, r: dict, heat_model: bool, want_heat: bool) -> 
 # ----- building a model (load) ------------------------------------------------------------------------------
 
 
-def model_from_config(cfg: dict, stream: dict | None, streams: Streams) -> ServedModel:
-    """load with `config`: a fresh two-stage model (kind "two_stage") or a fresh single network."""
+def model_from_config(
+    cfg: dict, stream: dict | None, streams: Streams, buffers: dict | None = None
+) -> ServedModel:
+    """load with `config`: a fresh two-stage model (kind "two_stage"; its hull may come as the buffer "hull_m")
+    or a fresh single network."""
     if cfg.get("kind") == "two_stage":
-        return TS2.TwoStageModel.from_config(cfg, streams)
+        return TS2.TwoStageModel.from_config(cfg, streams, buffers or {})
     if "num_keypoints" not in (cfg.get("model_config") or {}):
         raise _bad("config", "config.model_config.num_keypoints is required")
     t, sc = _make_trainer({**cfg, "stream": stream or cfg.get("stream")})
@@ -554,12 +557,12 @@ class NNOps:
             raise _bad("path", "give exactly one of path (a checkpoint) or config (a fresh model)")
         stream = _dict_arg(args, "stream")
         if cfg is not None:
-            model, source = model_from_config(cfg, stream, self.streams), "config"
+            model, source = model_from_config(cfg, stream, self.streams, buffers), "config"
         else:
             path = V.get_str(args, "path")
             model, source = model_from_checkpoint(path, args, stream, self.streams), str(path)
         self.install(model)
-        return {"loaded": True, "source": source, "model": model.info()}, {}
+        return {"loaded": True, "source": source, "model": model.info()}, model.info_buffers()
 
     def info_extra(self) -> dict:
         model = self.model

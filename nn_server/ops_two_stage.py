@@ -34,8 +34,9 @@ def _str_or_none(v) -> str | None:
 # ------------------------------------------------------------------------------------------------ load
 
 
-def model_from_config(cfg: dict) -> TwoStage:
-    """A fresh two-stage model from load's `config` with kind "two_stage" (PROTOCOL.md, load)."""
+def model_from_config(cfg: dict, buffers: dict | None = None) -> TwoStage:
+    """A fresh two-stage model from load's `config` with kind "two_stage" (PROTOCOL.md, load); the object's hull
+    is `config.object.hull_m` or the request buffer "hull_m" (float64 [N, 3])."""
     from keyloc.keypoints import KeypointFileError, from_json
 
     kp = cfg.get("keypoints")
@@ -45,7 +46,7 @@ def model_from_config(cfg: dict) -> TwoStage:
         ks = from_json(kp)
     except KeypointFileError as e:
         raise _bad("config.keypoints", str(e)) from None
-    geometry = _geometry(cfg.get("object"))
+    geometry = _geometry(cfg.get("object"), (buffers or {}).get("hull_m"))
     try:
         tc = TwoStageConfig.from_dict(cfg.get("two_stage"))
         return TwoStage(tc, ks.names, ks.sha256, ks.xyz, geometry, seed=int(cfg.get("seed", 0)))
@@ -53,9 +54,14 @@ def model_from_config(cfg: dict) -> TwoStage:
         raise _bad("config.two_stage", str(e)) from None
 
 
-def _geometry(geo) -> ObjectGeometry:
+def _geometry(geo, hull_buffer: np.ndarray | None = None) -> ObjectGeometry:
     if not isinstance(geo, dict):
         raise _bad("config.object", "required: {diameter_m, sphere_centre_m, sphere_radius_m, hull_m}")
+    if hull_buffer is not None:
+        if "hull_m" in geo:
+            raise _bad("hull_m", "give the hull once: config.object.hull_m or the buffer hull_m")
+        hull = V.get_array({"hull_m": hull_buffer}, "hull_m", ("float64",), (None, 3))
+        geo = {**geo, "hull_m": hull.tolist()}
     try:
         geometry = ObjectGeometry(
             float(geo["diameter_m"]),
@@ -84,7 +90,11 @@ def model_info(m: TwoStage) -> dict:
         "localizer_step": m.loc.step_count,
         "elapsed_s": dict(m.elapsed_s),
         "budget_s": m.budget_s,
-        "geometry": m.geometry.to_dict(),
+        # the hull is the load reply's buffer "hull_m" (it may be larger than a header), here only its size
+        "geometry": {
+            **{k: v for k, v in m.geometry.to_dict().items() if k != "hull_m"},
+            "hull_vertices": len(m.geometry.hull_m),
+        },  # fmt: skip
         "calibration": dict(m.kp.calibration),
         "device": str(m.kp.device),
         "uses_priors": bool(m.kp.model.uses_priors),
@@ -159,11 +169,16 @@ class TwoStageModel(ServedModel):
         self.ring: RingViews | None = None
 
     @classmethod
-    def from_config(cls, cfg: dict, streams: Streams) -> TwoStageModel:
-        return cls(model_from_config(cfg), streams)
+    def from_config(cls, cfg: dict, streams: Streams, buffers: dict | None = None) -> TwoStageModel:
+        return cls(model_from_config(cfg, buffers), streams)
 
     def info(self) -> dict:
         return model_info(self.model)
+
+    def info_buffers(self) -> dict:
+        # the hull travels as a buffer: a scanned mesh's (2,365 vertices for the LM-O duck) is larger than a
+        # JSON header may be (PROTOCOL.md, section 4)
+        return {"hull_m": np.ascontiguousarray(self.model.geometry.hull_m, dtype=np.float64).reshape(-1, 3)}
 
     def uses_priors(self) -> bool:
         return self.model.kp.model.uses_priors

@@ -103,6 +103,10 @@ class ServedModel(ABC):
     def info(self) -> dict:
         """The `model` object of the load, info and train_status replies."""
 
+    def info_buffers(self) -> dict:
+        """The buffers of the load reply beside `info()` (a two-stage model's convex hull: "hull_m")."""
+        return {}
+
     @abstractmethod
     def uses_priors(self) -> bool:
         """Whether the keypoint network takes prior keypoints (info's `uses_priors`)."""

@@ -487,10 +487,18 @@ class NNClient(_Common):
         timeout_s: float | None = None,
         retries: int | None = None,
         wait_busy_s: float = 0.0,
-    ) -> Result:
-        """Replace the model: a checkpoint (path) or a fresh one (config); `{"loaded", "source", "model"}`."""
+    ) -> tuple[Result, Buffers]:
+        """Replace the model: a checkpoint (path) or a fresh one (config); `({"loaded", "source", "model"},
+        buffers)`, with a two-stage model's convex hull as the buffer "hull_m". A config's `object.hull_m` is
+        sent as the request buffer "hull_m" (a scanned mesh's hull is larger than a JSON header may be)."""
+        bufs = None
+        obj = config.get("object") if config is not None else None
+        if isinstance(obj, Mapping) and "hull_m" in obj:
+            obj = dict(obj)
+            bufs = {"hull_m": np.ascontiguousarray(obj.pop("hull_m"), dtype=np.float64).reshape(-1, 3)}
+            config = {**config, "object": obj}
         a = _args(path=_fspath(path), config=config, train=train, stream=stream)
-        return self._op("load", a, None, timeout_s, retries, wait_busy_s)[0]
+        return self._op("load", a, bufs, timeout_s, retries, wait_busy_s)
 
     def train_start(
         self,
