@@ -597,3 +597,27 @@ def test_the_export_carries_the_fitted_pose_confidence_and_a_bad_one_is_one_line
     (bad / MANIFEST).write_text(json.dumps(man))
     with pytest.raises(OnnxModelError, match=r"keyloc_onnx.json: pose_confidence.threshold"):
         OnnxPredictor(bad, fitted.keypoints)
+
+
+def test_the_onnx_runtime_runs_the_refine_pass_the_checkpoint_chose(fitted, tmp_path):
+    """keyloc_onnx.json pose.refine true: the second pass crops at the box of the first pose (box_source
+    "pose"), as the service Predictor does; PredictConfig(refine=False) overrides it."""
+    import shutil
+
+    from clients.onnx_predict import MANIFEST, OnnxPredictor
+    from clients.predictor import PredictConfig
+    from keyloc.camera import load_camera
+
+    folder = tmp_path / "onnx"
+    shutil.copytree(fitted.onnx, folder)
+    man = json.loads((folder / MANIFEST).read_text())
+    man["pose"]["refine"] = True
+    (folder / MANIFEST).write_text(json.dumps(man))
+    cam = load_camera(fitted.tmp / "cam.json")
+    img = fitted.frames[2].image
+    with OnnxPredictor(folder, fitted.keypoints, PredictConfig(mc=1)) as pr:
+        assert pr.config.refine is True
+        res = pr.predict(img, cam)
+    assert res["pose"]["success"] and res["box_source"] == "pose"
+    with OnnxPredictor(folder, fitted.keypoints, PredictConfig(mc=1, refine=False)) as pr:
+        assert pr.predict(img, cam)["box_source"] == "localizer"
