@@ -8,13 +8,17 @@ continue exactly as if the run had not stopped. An existing --out is never repla
 the command refuses it unless --overwrite is given. Under torchrun it trains with DDP (nn_server/distributed.py).
 
 Errors (a missing dataset, an unreadable checkpoint, a keypoint set that is not the dataset's) are one line on
-stderr and exit code 2.
+stderr and exit code 2. Flags that cannot work are refused so before anything starts, in argparse's wording
+("argument --FLAG: ..."): a --minutes that is not a positive number, a --steps below 1, --validation without
+--pool, and the --pool inputs of train_pool.check_pool_inputs (a --validation set of another mesh, units or
+keypoint set than the pool's, or no keyloc dataset with a test split; a --keypoints that is not the pool's set).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -45,6 +49,12 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "--backgrounds", default=None, help="--pool: a folder of background photos for the composites"
     )
     p.add_argument("--save-every", type=float, default=120.0, help="--pool: seconds between checkpoints")
+    p.add_argument(
+        "--progress-every",
+        type=float,
+        default=15.0,
+        help="--pool: seconds between progress lines on stderr (steps, steps/s, loss, time left; 0 = none)",
+    )
     p.add_argument("--out", required=True, help="checkpoint to write (keyloc.ckpt format)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--steps", type=int, help="train until this global step (default 1000)")
@@ -63,7 +73,7 @@ def _add_args(p: argparse.ArgumentParser) -> None:
         "--keypoints",
         default=None,
         help="keypoint set file (default DIR/keypoints/obj_%%06d.json); it must be the set the dataset was "
-        "made with (same sha256 as DIR/keypoints and manifest.json)",
+        "made with (same sha256 as DIR/keypoints and manifest.json); with --pool, if given, the pool's set",
     )
     p.add_argument("--model", default="hourglass", help="hourglass | filtering | resnet_reg | roked | dream")
     p.add_argument("--model-config", default="{}", help="JSON overrides of the model config")
@@ -110,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     out = _checked_out(args)
+    _check_flags(args)
     from protocol.threads import configure_threads
 
     configure_threads(use_torch=False)  # KEYLOC_THREADS, before torch is imported (--threads overrides)
@@ -163,6 +174,26 @@ def _checked_out(args: argparse.Namespace) -> Path:
     if out.is_dir():
         raise TrainError(f"--out {out} is a folder; give the checkpoint file to write")
     return out
+
+
+def _check_flags(args: argparse.Namespace) -> None:
+    """Refuse (TrainError, "argument --FLAG: ...") the flags that cannot work, before anything starts."""
+    if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
+        raise TrainError(f"argument --minutes: must be a positive number of minutes, not {args.minutes:g}")
+    if args.steps is not None and args.steps < 1:
+        raise TrainError(f"argument --steps: must be at least 1, not {args.steps}")
+    if args.progress_every < 0:
+        raise TrainError(
+            f"argument --progress-every: must be 0 (none) or more seconds, not {args.progress_every:g}"
+        )
+    if args.pool:
+        from .train_pool import check_pool_inputs
+
+        check_pool_inputs(args)  # raises PoolInputError (a ValueError)
+    elif args.validation:
+        raise TrainError(
+            "argument --validation: only with --pool (--dataset validates on --val-fraction of its frames)"
+        )
 
 
 def _split_validation(refs: list, val_fraction: float, seed: int) -> tuple[list, list]:
