@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 SCENE_HELP = "scene_server endpoint (default: start one on loopback)"
 NN_HELP = "nn_server endpoint (default: start one on loopback)"
@@ -42,6 +43,23 @@ def add_units(p: argparse.ArgumentParser, help: str | None = None) -> None:
 def add_force(p: argparse.ArgumentParser, help: str = FORCE_HELP) -> None:
     """--force: accept a mesh whose size is implausible for its units."""
     p.add_argument("--force", action="store_true", help=help)
+
+
+def add_overwrite(p: argparse.ArgumentParser, what: str) -> None:
+    """--overwrite: replace an existing --out (docs/formats.md: nothing is overwritten silently)."""
+    p.add_argument(
+        "--overwrite", action="store_true", help=f"replace an existing {what} (refused by default)"
+    )
+
+
+def refuse_existing_out(command: str, out: str | Path, overwrite: bool) -> bool:
+    """True (after one line on stderr) when --out exists, is not an empty folder and --overwrite is not given."""
+    out = Path(out)
+    taken = out.exists() and not (out.is_dir() and not any(out.iterdir()))
+    if taken and not overwrite:
+        print(f"keyloc {command}: --out {out} exists; pass --overwrite to replace it", file=sys.stderr)
+        return True
+    return False
 
 
 def add_frame_size(p: argparse.ArgumentParser) -> None:

@@ -1,4 +1,4 @@
-"""keyloc export --model m.pt --out DIR [--opset N] [--no-check]
+"""keyloc export --model m.pt --out DIR [--opset N] [--no-check] [--overwrite]
 
 Writes a two-stage checkpoint's networks as ONNX graphs for runtimes without torch (docs/formats.md "ONNX
 export"): DIR/localizer.onnx, DIR/keypoints_prefix.onnx, DIR/keypoints_head.onnx (the keypoint network's MC
@@ -8,7 +8,8 @@ them with onnxruntime.
 
 Each export is checked: onnxruntime must reproduce fp32 torch to 1e-4 on random inputs (--no-check skips it).
 
-Exit status: 0 on success, 1 on errors (one line naming the file).
+Exit status: 0 on success, 1 on errors (one line naming the file), 2 when --out exists and is not empty
+(--overwrite replaces it).
 """
 
 from __future__ import annotations
@@ -26,17 +27,20 @@ def add_parser(subparsers) -> None:
     cli.add_out(p, "export folder (created)")
     p.add_argument("--opset", type=int, default=None, help="ONNX opset (default 17)")
     p.add_argument("--no-check", action="store_true", help="skip the onnxruntime-vs-torch check")
+    cli.add_overwrite(p, "non-empty --out folder")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    out = Path(args.out)
+    if cli.refuse_existing_out("export", out, args.overwrite):
+        return 2
     from protocol.threads import configure_threads
 
     configure_threads(use_torch=True)
     from nn_server.checkpoint import CheckpointError
     from nn_server.export import DEFAULT_OPSET, MANIFEST, ExportError, export_checkpoint
 
-    out = Path(args.out)
     try:
         man = export_checkpoint(args.model, out, args.opset or DEFAULT_OPSET, check=not args.no_check)
     except (CheckpointError, ExportError, ValueError, OSError) as e:

@@ -7,7 +7,7 @@ Runs in-process: it calls the same library the scene service's `seed` op calls (
 keyloc.generate.seed.seed_keypoints), so no service is started and `--scene` is not needed.
 
     keyloc seed --mesh M --method {random,fps,orb,sift,surf} -n N --out kp.json
-                [--seed S] [--views V] [--min-spacing M] [--units m|mm|auto] [--force]
+                [--seed S] [--views V] [--min-spacing M] [--units m|mm|auto] [--force] [--overwrite]
     keyloc seed --mesh M --method imported --points P.json --out kp.json   # [[x, y, z], ...] in metres, or
                 [--kpts3d-dataset lmo --kpts3d-obj 1]                        # the semantic-keypoints file (mm)
 """
@@ -34,6 +34,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--min-spacing", type=float, default=None, help="metres (default 2%% of the diameter)")
     cli.add_units(p)
     cli.add_force(p)
+    cli.add_overwrite(p, "--out file")
     p.add_argument("--points", help="imported: JSON [[x, y, z], ...] in metres, or a kpts3d file")
     p.add_argument(
         "--kpts3d-dataset", default=None, help="imported: dataset key of a kpts3d file (mm), e.g. lmo"
@@ -53,6 +54,8 @@ def run(args) -> int:
     from keyloc.keypoints import save_keypoints
     from keyloc.mesh import MeshLoadError, check_plausible_size, load_mesh
 
+    if cli.refuse_existing_out("seed", args.out, args.overwrite):
+        return 2
     try:
         lm = load_mesh(args.mesh, units=args.units)
         check_plausible_size(lm, force=args.force)

@@ -169,6 +169,20 @@ def test_keyloc_seed_command_writes_a_valid_file(box_mesh, tmp_path, capsys):
     assert len(ks.keypoints) == 6 and ks.seeder.method == "fps" and ks.seeder.views == 4
 
 
+def test_keyloc_seed_refuses_to_replace_a_keypoint_set_without_overwrite(box_mesh, tmp_path, capsys):
+    from clients.cli import main
+
+    out = tmp_path / "kp.json"
+    out.write_text("hand-clicked")
+    argv = ["seed", "--mesh", box_mesh.path, "--method", "fps", "-n", "6", "--views", "4", "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"keyloc seed: --out {out} exists; pass --overwrite to replace it"
+    assert out.read_text() == "hand-clicked"
+    assert main([*argv, "--overwrite"]) == 0
+    assert len(load_keypoints(out, box_mesh).keypoints) == 6
+
+
 # ----------------------------------------------------------------------- an implausible size refuses to seed
 
 

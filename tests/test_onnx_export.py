@@ -621,3 +621,15 @@ def test_the_onnx_runtime_runs_the_refine_pass_the_checkpoint_chose(fitted, tmp_
     assert res["pose"]["success"] and res["box_source"] == "pose"
     with OnnxPredictor(folder, fitted.keypoints, PredictConfig(mc=1, refine=False)) as pr:
         assert pr.predict(img, cam)["box_source"] == "localizer"
+
+
+def test_export_refuses_a_non_empty_out_folder_without_overwrite(fitted, tmp_path, capsys):
+    from clients.cli import main
+
+    out = tmp_path / "onnx"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert main(["export", "--model", str(fitted.tmp / "model.pt"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"keyloc export: --out {out} exists; pass --overwrite to replace it"
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
