@@ -158,3 +158,14 @@ def test_keyloc_annotate_takes_force_like_seed_and_generate():
     )
     assert ns.force is True
     assert build_parser().parse_args(["annotate", "--mesh", "m.ply", "--out", "kp.json"]).force is False
+
+
+def test_a_client_hanging_up_mid_reply_prints_no_traceback_and_the_server_keeps_serving(server, capsys):
+    # what socketserver does when a handler's write hits a closed connection: handle_error inside the except
+    for exc in (BrokenPipeError(32, "Broken pipe"), ConnectionResetError(104, "Connection reset by peer")):
+        try:
+            raise exc
+        except ConnectionError:
+            server.handle_error(None, ("127.0.0.1", 50000))
+    assert capsys.readouterr().err == ""
+    assert _state_ok(server.server_address[1])

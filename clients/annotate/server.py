@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 import time
 from http import HTTPStatus
@@ -64,6 +65,15 @@ class AnnotateServer(ThreadingHTTPServer):
         self.allowed_hosts = (
             {f"{h}:{port}" for h in ("127.0.0.1", "localhost", "[::1]")} if host in LOOPBACK else None
         )
+
+    def handle_error(self, request, client_address) -> None:
+        """A browser that hangs up mid-reply (a closed tab, a reload) is no error: socketserver would print a
+        20-line BrokenPipeError traceback; anything else goes to the log with its traceback."""
+        exc = sys.exc_info()[1]
+        if isinstance(exc, ConnectionError | TimeoutError):
+            log.debug("annotate: %s hung up (%s)", client_address, type(exc).__name__)
+            return
+        log.exception("annotate: request from %s failed", client_address)
 
     @property
     def url(self) -> str:
