@@ -100,7 +100,8 @@ def render_pool(
     if left:
         raise PoolRenderError(
             f"{len(left)} shard(s) not rendered: "
-            f"{'; '.join(shared.errors) or 'no scene service finished them'}; rerun the command to resume"
+            f"{'; '.join(dict.fromkeys(shared.errors)) or 'no scene service finished them'}; "
+            "rerun the command to resume"
         )
     elapsed = time.monotonic() - t0
     done_views = shared.done_views
@@ -118,9 +119,9 @@ def render_pool(
 def _pool_size(out_p: Path, out: str, n: int, lm, kp_json: dict, cfg, seed: int) -> int:
     """The number of views to render into out_p: n, or the pool already there if it is larger. A pool there
     must be this one (same mesh, keypoints, randomization and seed); raises PoolRenderError for another pool,
-    a file, or a non-empty folder without a pool."""
+    a file, or a non-empty folder without a pool (other than one being created: keyloc.formats.pool)."""
     from keyloc.control.pool import PoolSpec
-    from keyloc.formats.pool import PoolError, read_manifest
+    from keyloc.formats.pool import PoolError, is_creation_file, read_manifest
 
     if out_p.exists() and not out_p.is_dir():
         raise PoolRenderError(f"--out {out}: exists and is not a folder")
@@ -136,7 +137,8 @@ def _pool_size(out_p: Path, out: str, n: int, lm, kp_json: dict, cfg, seed: int)
                 f"{out} holds another pool (differs in: {', '.join(diff)}); choose another --out or delete it"
             )
         return max(n, int(old.get("n_views", 0)))
-    if out_p.is_dir() and any(out_p.iterdir()):
+    # a pool being created there (by another run now, or a killed one) the scene services check themselves
+    if out_p.is_dir() and any(not is_creation_file(p.name) for p in out_p.iterdir()):
         raise PoolRenderError(
             f"--out {out}: the folder is not empty and holds no pool; choose an empty or new one"
         )
@@ -150,6 +152,8 @@ class _Shards:
     work: queue.Queue  # lists of at most SHARDS_PER_CALL shard indices
     bar: object | None  # tqdm progress bar (shards), or None
     lock: threading.Lock = field(default_factory=threading.Lock)
+    # set once the first service created the pool (or failed to): the others take shards only then
+    created: threading.Event = field(default_factory=threading.Event)
     done_views: int = 0
     errors: list[str] = field(default_factory=list)
 
@@ -158,7 +162,8 @@ def _render_shards(
     eps: list[str], pending: list, mesh: str, units: str, args_base: dict, progress: bool
 ) -> _Shards:
     """Render the pending shards on the scene services at eps, one thread each, SHARDS_PER_CALL shards a
-    call; a service that stops answering hands its shards back to the others."""
+    call; a service that stops answering hands its shards back to the others. The first service creates the
+    pool (its manifest) before any shard is handed out."""
     work: queue.Queue = queue.Queue()
     for i in range(0, len(pending), SHARDS_PER_CALL):
         work.put(pending[i : i + SHARDS_PER_CALL])
@@ -169,7 +174,8 @@ def _render_shards(
         bar = tqdm(total=len(pending), unit="shard", desc="pool", file=sys.stderr, dynamic_ncols=True)
     shared = _Shards(work, bar)
     threads = [
-        threading.Thread(target=_serve, args=(ep, shared, mesh, units, args_base), daemon=True) for ep in eps
+        threading.Thread(target=_serve, args=(ep, shared, mesh, units, args_base, i == 0), daemon=True)
+        for i, ep in enumerate(eps)
     ]
     for th in threads:
         th.start()
@@ -180,15 +186,23 @@ def _render_shards(
     return shared
 
 
-def _serve(ep: str, shared: _Shards, mesh: str, units: str, args_base: dict) -> None:
+def _serve(ep: str, shared: _Shards, mesh: str, units: str, args_base: dict, create: bool) -> None:
     """One thread: load the mesh on the scene service at ep, then render shards from the queue until it is
-    empty or the service stops answering."""
+    empty or the service stops answering. With `create`, first create the pool (`shards: []`), which the
+    other threads wait for; a pool that cannot be created there is then each service's own error to report."""
     from protocol.errors import RemoteError, ServiceTimeout
     from protocol.typed import SceneClient
 
     c = SceneClient(ep, name="keyloc-pool")
     try:
         res = c.load_mesh(path=str(Path(mesh).resolve()), units=units, timeout_s=120)
+        if create:
+            try:
+                c.render_pool(**args_base, mesh_id=res["mesh_id"], shards=[], timeout_s=600, wait_busy_s=600)
+            finally:
+                shared.created.set()
+        else:
+            shared.created.wait()
         while True:
             try:
                 shards = shared.work.get_nowait()
@@ -207,10 +221,12 @@ def _serve(ep: str, shared: _Shards, mesh: str, units: str, args_base: dict) -> 
                 shared.done_views += r["views"]
                 if shared.bar is not None:
                     shared.bar.update(len(shards))
-    except RemoteError as e:
+    except (RemoteError, ServiceTimeout) as e:
         with shared.lock:
             shared.errors.append(f"{ep}: {e}")
     finally:
+        if create:
+            shared.created.set()  # (a failed load_mesh)
         c.close()
 
 

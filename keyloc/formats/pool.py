@@ -23,6 +23,12 @@ Its record (metres, OpenCV camera and pixels, integer coordinates at pixel centr
 Complete or absent: every file goes through a temporary name and os.replace, the .bin before its .json, and a
 shard is finished exactly when its .json exists. A killed run leaves at most temporary files, which the next run
 deletes; since a view depends on (seed, index) only, the resumed pool is byte-identical to an unbroken one.
+
+Several writers at once (scene services sharing one pool's shards): keypoints.json, then manifest.json, are each
+created only where absent (a complete temporary hard-linked to the name), so exactly one writer creates the pool
+and the others find it and check its identity; a folder without a manifest may hold only a pool being created
+(its keypoints.json with the same bytes, temporaries). A writer whose temporary another writer's clean-up deleted
+writes it again. The folder then holds the bytes one writer alone would have written.
 """
 
 from __future__ import annotations
@@ -123,10 +129,44 @@ def decode_rgba(data: bytes | memoryview, size: tuple[int, int]) -> np.ndarray:
 # writing
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def _atomic_write(path: Path, data: bytes, tries: int = 5) -> None:
+    """Write through a temporary name and os.replace. Another writer of the same pool (a second scene service)
+    may delete the temporary in flight (clear_temporaries, which cannot tell a killed run's from a live one's);
+    the write is then made again."""
     from keyloc.formats.bop_writer import atomic_write_bytes
 
-    atomic_write_bytes(path, data)
+    for attempt in range(tries):
+        try:
+            atomic_write_bytes(path, data)
+            return
+        except FileNotFoundError:
+            if attempt == tries - 1 or not path.parent.is_dir():
+                raise
+
+
+def _create_file(path: Path, data: bytes) -> bool:
+    """Create `path` holding `data`, complete, only if it does not exist yet (a temporary hard-linked to the
+    name: of several writers exactly one creates it). Returns False if it existed already. On a file system
+    without hard links it falls back to os.replace (the last of writers with the same bytes wins)."""
+    import os
+    import secrets
+
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(6)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        except OSError:  # no hard links here (some network or FUSE file systems)
+            if path.exists():
+                return False
+            os.replace(tmp, path)
+        return True
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def shard_paths(root: Path, shard: int) -> tuple[Path, Path]:
@@ -175,29 +215,82 @@ def clear_temporaries(root: str | Path) -> int:
     return n
 
 
+STATIC_FILES = ("manifest.json", "keypoints.json")
+
+
+def is_creation_file(name: str) -> bool:
+    """Whether a file of this name, in a pool folder without a manifest, may belong to a pool being created:
+    its keypoints.json or a temporary of the two static files."""
+    return name == "keypoints.json" or _is_static_temporary(name)
+
+
+def _is_static_temporary(name: str) -> bool:
+    return name.startswith(tuple(f".{f}." for f in STATIC_FILES)) and name.endswith(".tmp")
+
+
+def _check_identity(root: Path, old: dict, manifest: dict) -> None:
+    if old.get("identity") != manifest["identity"]:
+        diff = sorted(
+            k for k in manifest["identity"] if (old.get("identity") or {}).get(k) != manifest["identity"][k]
+        )
+        raise PoolError(
+            f"{root} holds another pool (differs in: {', '.join(diff) or 'identity'}); "
+            "choose another folder or delete it"
+        )
+
+
 def write_manifest(root: str | Path, manifest: dict, keypoints_json: dict) -> None:
-    """Create the pool's static files, or check that an existing pool has the same identity (PoolError)."""
+    """Create the pool's static files, or check that an existing pool has the same identity (PoolError); a
+    larger n_views than the manifest's extends the pool.
+
+    Safe for several writers at once (scene services sharing one new pool's shards): keypoints.json, then
+    manifest.json, are each created only where absent, so the first writer creates the pool and the others find
+    it and check its identity. A folder without a manifest may hold only a pool being created (its
+    keypoints.json with the same bytes, temporaries of the two files); anything else is refused. The manifest
+    exists exactly when both files are complete."""
     root = Path(root)
     path = root / "manifest.json"
-    if path.exists():
-        old = read_manifest(root)
-        if old.get("identity") != manifest["identity"]:
-            diff = sorted(
-                k
-                for k in manifest["identity"]
-                if (old.get("identity") or {}).get(k) != manifest["identity"][k]
-            )
+    kp_path = root / "keypoints.json"
+    kp_bytes = (json.dumps(keypoints_json, indent=1) + "\n").encode()
+    data = (json.dumps(manifest, indent=1) + "\n").encode()
+    if root.exists() and not root.is_dir():
+        raise PoolError(f"{root} exists and is not a folder")
+    if not path.exists():
+        strays = sorted(
+            p.name
+            for p in (root.iterdir() if root.is_dir() else ())
+            if not _is_static_temporary(p.name)
+            and not (p.name == "keypoints.json" and _same_bytes(p, kp_bytes))
+        )
+        # a pool another writer finished meanwhile shows its files: look again for its manifest
+        if strays and not path.exists():
             raise PoolError(
-                f"{root} holds another pool (differs in: {', '.join(diff) or 'identity'}); "
-                "choose another folder or delete it"
+                f"{root} is not empty and holds no pool manifest ({', '.join(strays[:3])}"
+                f"{', ...' if len(strays) > 3 else ''}); choose an empty or new folder"
             )
-        if int(old.get("n_views", 0)) >= int(manifest["n_views"]):
-            return
-    elif root.exists() and any(root.iterdir()):
-        raise PoolError(f"{root} is not empty and holds no pool manifest; choose an empty or new folder")
-    root.mkdir(parents=True, exist_ok=True)
-    _atomic_write(root / "keypoints.json", (json.dumps(keypoints_json, indent=1) + "\n").encode())
-    _atomic_write(path, (json.dumps(manifest, indent=1) + "\n").encode())
+    if not path.exists():
+        root.mkdir(parents=True, exist_ok=True)
+        if not _create_file(kp_path, kp_bytes) and not _same_bytes(kp_path, kp_bytes):
+            if not path.exists():
+                raise PoolError(
+                    f"{root} is not empty and holds no pool manifest (keypoints.json of another keypoint "
+                    "set); choose an empty or new folder"
+                )
+        elif _create_file(path, data):
+            return  # this writer created the pool
+    old = read_manifest(root)  # the pool there, made earlier or by another writer just now
+    _check_identity(root, old, manifest)
+    if int(old.get("n_views", 0)) >= int(manifest["n_views"]):
+        return
+    _atomic_write(kp_path, kp_bytes)
+    _atomic_write(path, data)
+
+
+def _same_bytes(path: Path, data: bytes) -> bool:
+    try:
+        return path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data
+    except FileNotFoundError:
+        return False
 
 
 def read_manifest(root: str | Path) -> dict:
