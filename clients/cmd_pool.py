@@ -10,7 +10,6 @@ command is run again, and gives the same bytes as an unbroken one; a larger -n e
 
 from __future__ import annotations
 
-import argparse
 import json
 import queue
 import sys
@@ -19,16 +18,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from clients import args as cli
+
 SHARDS_PER_CALL = 2
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "pool",
-        help="render a view pool (object-only views with ground truth) through the scene services",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "render a view pool (object-only views with ground truth) through the scene services"
+    p = cli.add_command(subparsers, "pool", summary, __doc__)
     p.add_argument("--mesh", required=True, help="CAD model (.obj .ply .glb .gltf .stl)")
     p.add_argument("--keypoints", required=True, help="keypoint-set file (keyloc.keypoints JSON)")
     p.add_argument("-n", type=int, required=True, help="number of views")
