@@ -94,16 +94,14 @@ def main() -> None:
     bare.close()
 
     from clients.services import start
-    from protocol.client import Client
+    from protocol.typed import SceneClient
 
     svc = start("scene_server")
     try:
         import json
 
-        c = Client(svc.endpoint)
-        mesh_id = c.call("load_mesh", {"path": str(default_object_path()), "units": "m"}, timeout_s=120)[0][
-            "mesh_id"
-        ]
+        c = SceneClient(svc.endpoint)
+        mesh_id = c.load_mesh(path=default_object_path(), units="m", timeout_s=120)["mesh_id"]
         args = {
             "mesh_id": mesh_id,
             "keypoints": json.loads(json.dumps(ks.to_json())),
@@ -114,7 +112,7 @@ def main() -> None:
         def op_rate() -> float:
             t0 = time.perf_counter()
             for s in range(0, n, batch):
-                c.call("render_pool", {**args, "start": s, "stop": min(n, s + batch)}, timeout_s=120)
+                c.render_pool(**args, start=s, stop=min(n, s + batch), timeout_s=120)
             return n / (time.perf_counter() - t0)
 
         def local_rate() -> float:

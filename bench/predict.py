@@ -90,13 +90,14 @@ def main() -> None:
     model, kp_path, image_path, cam_path = make_inputs(tmp)
     keypoints = load_keypoint_set(kp_path)
     camera = load_camera(cam_path)
-    nn_ops.handle_load({"path": str(model)}, {})  # the in-process baseline's model
+    local = nn_ops.NNOps()  # the in-process baseline's own NN state (no service), closed after its rows
+    local.handle_load({"path": str(model)}, {})  # the in-process baseline's model
 
     def in_process(t: int) -> dict:
         t0 = time.perf_counter()
         image, decode_ms = read_image(image_path)
         t1 = time.perf_counter()
-        res, _ = nn_ops.handle_predict({"t": t}, {"image": image})
+        res, _ = local.handle_predict({"t": t}, {"image": image})
         t2 = time.perf_counter()
         uv = np.array([k["uv"] for k in res["keypoints"]])
         cov = np.array([k["cov"] for k in res["keypoints"]])
@@ -106,29 +107,32 @@ def main() -> None:
         t3 = time.perf_counter()
         return {"decode": decode_ms, "nn": 1e3 * (t2 - t1), "pnp": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}
 
-    rows = {}
-    keys = ("decode", "nn", "nn_service", "pnp", "total")
-    with services() as (scene_ep, nn_ep):
-        for t, rounds, enc in ((1, a.rounds, "png"), (1, a.rounds, "raw"), (20, a.rounds_t20, "png")):
-            cfg = PredictConfig(mc=t, min_score=0.0, encoding=enc)
-            with Predictor(scene_ep, nn_ep, model, keypoints, cfg) as pred:
-                pred.predict(read_image(image_path)[0], camera)  # warm-up (first call allocates)
-                in_process(t)
-                svc, base = [], []
-                for _ in range(rounds):
-                    image, decode_ms = read_image(image_path)
-                    r = pred.predict(image, camera, decode_ms=decode_ms)
-                    svc.append({**r["timing_ms"], "nn_service": r["nn_timing_ms"]["total"]})
-                    base.append(in_process(t))
-            med = {k: statistics.median(r[k] for r in svc) for k in keys}
-            medb = {k: statistics.median(r[k] for r in base) for k in ("decode", "nn", "pnp", "total")}
-            rows[(t, enc)] = (med, medb)
-            print(
-                f"t={t:2d} {enc}: round trip total {med['total']:.1f} ms (decode {med['decode']:.1f}, nn {med['nn']:.1f} "
-                f"of which inside nn_server {med['nn_service']:.1f}, pnp {med['pnp']:.1f}); in-process total "
-                f"{medb['total']:.1f} ms (nn {medb['nn']:.1f}, pnp {medb['pnp']:.1f}) [{rounds} rounds]",
-                flush=True,
-            )
+    try:
+        rows = {}
+        keys = ("decode", "nn", "nn_service", "pnp", "total")
+        with services() as (scene_ep, nn_ep):
+            for t, rounds, enc in ((1, a.rounds, "png"), (1, a.rounds, "raw"), (20, a.rounds_t20, "png")):
+                cfg = PredictConfig(mc=t, min_score=0.0, encoding=enc)
+                with Predictor(scene_ep, nn_ep, model, keypoints, cfg) as pred:
+                    pred.predict(read_image(image_path)[0], camera)  # warm-up (first call allocates)
+                    in_process(t)
+                    svc, base = [], []
+                    for _ in range(rounds):
+                        image, decode_ms = read_image(image_path)
+                        r = pred.predict(image, camera, decode_ms=decode_ms)
+                        svc.append({**r["timing_ms"], "nn_service": r["nn_timing_ms"]["total"]})
+                        base.append(in_process(t))
+                med = {k: statistics.median(r[k] for r in svc) for k in keys}
+                medb = {k: statistics.median(r[k] for r in base) for k in ("decode", "nn", "pnp", "total")}
+                rows[(t, enc)] = (med, medb)
+                print(
+                    f"t={t:2d} {enc}: round trip total {med['total']:.1f} ms (decode {med['decode']:.1f}, nn {med['nn']:.1f} "
+                    f"of which inside nn_server {med['nn_service']:.1f}, pnp {med['pnp']:.1f}); in-process total "
+                    f"{medb['total']:.1f} ms (nn {medb['nn']:.1f}, pnp {medb['pnp']:.1f}) [{rounds} rounds]",
+                    flush=True,
+                )
+    finally:
+        local.close()
     two = two_stage_rows(tmp, a.rounds, a.rounds_t20, a.quick)
     load = os.getloadavg()[0]
     for (t, enc), (med, medb) in rows.items():

@@ -41,22 +41,22 @@ def main() -> None:
     raycast(mesh, K, R, T, uv[:10])  # builds the embree scene
 
     from clients.services import start
-    from protocol.client import Client
+    from protocol.typed import SceneClient
 
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "sphere.ply"
         mesh.export(path)
         svc = start("scene_server")
         try:
-            c = Client(svc.endpoint)
-            mesh_id = c.call("load_mesh", {"path": str(path), "units": "m"}, timeout_s=120)[0]["mesh_id"]
+            c = SceneClient(svc.endpoint)
+            mesh_id = c.load_mesh(path=path, units="m", timeout_s=120)["mesh_id"]
             base = {"mesh_id": mesh_id, "K": K.tolist(), "R": R.tolist(), "t": T.tolist()}
-            c.call("raycast", {**base, "uv": [320.0, 240.0]})  # warm-up (embree scene in the service)
+            c.raycast(**base, uv=[320.0, 240.0])  # warm-up (embree scene in the service)
             wire, local = [], []
             for i in range(clicks):
                 u = uv[i].tolist()
                 t0 = time.perf_counter()
-                c.call("raycast", {**base, "uv": u})
+                c.raycast(**base, uv=u)  # a list: JSON in args
                 wire.append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 raycast(mesh, K, R, T, uv[i : i + 1])
@@ -75,7 +75,7 @@ def main() -> None:
             rates_w, rates_l = [], []
             for _ in range(reps):
                 t0 = time.perf_counter()
-                res, bufs = c.call("raycast", base, {"uv": uv}, timeout_s=60)
+                res, bufs = c.raycast(**base, uv=uv, timeout_s=60)  # an array: the uv buffer
                 rates_w.append(n_rays / (time.perf_counter() - t0))
                 t0 = time.perf_counter()
                 raycast(mesh, K, R, T, uv)

@@ -159,26 +159,26 @@ def main() -> None:
     bare.close()
 
     from clients.services import start
-    from protocol.client import Client
+    from protocol.typed import SceneClient
 
     svc = start("scene_server")
     try:
-        c = Client(svc.endpoint)
+        c = SceneClient(svc.endpoint)
         path = "/tmp/keyloc_bench_render_sphere.ply"
         mesh.export(path)
-        mesh_id = c.call("load_mesh", {"path": path, "units": "m"}, timeout_s=120)[0]["mesh_id"]
+        mesh_id = c.load_mesh(path=path, units="m", timeout_s=120)["mesh_id"]
 
         def over_wire(R, t):
-            args = {
-                "mesh_id": mesh_id,
-                "K": K.tolist(),
-                "R": R.tolist(),
-                "t": t.tolist(),
-                "width": W,
-                "height": H,
-                "options": {"encoding": "raw"},
-            }
-            return c.call("render", args, timeout_s=60)
+            return c.render(
+                mesh_id=mesh_id,
+                K=K.tolist(),
+                R=R.tolist(),
+                t=t.tolist(),
+                width=W,
+                height=H,
+                options={"encoding": "raw"},
+                timeout_s=60,
+            )
 
         compare(
             "render op over the protocol (raw buffers) vs in-process renderer",

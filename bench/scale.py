@@ -35,7 +35,7 @@ def main() -> None:
     from keyloc.control.randomize import RandomizationConfig, for_mesh
     from keyloc.keypoints import Keypoint, KeypointSet, MeshRef
     from keyloc.mesh import load_mesh
-    from protocol.client import Client
+    from protocol.typed import NNClient, SceneClient
 
     lm = load_mesh(default_object_path(), "m")
     kp = lm.mesh.vertices[::14]
@@ -50,24 +50,24 @@ def main() -> None:
     scenes = [start("scene_server"), start("scene_server")]
     load0 = os.getloadavg()[0]
     try:
-        c = Client(nn.endpoint)
-        c.call("load", {"config": two_stage_config(kp_json, lm)}, timeout_s=120)
-        feeders = [Client(s.endpoint) for s in scenes]
+        c = NNClient(nn.endpoint)
+        c.load(config=two_stage_config(kp_json, lm), timeout_s=120)
+        feeders = [SceneClient(s.endpoint) for s in scenes]
 
         def rate(k: int) -> float:
-            c.call("train_start", {"source": "stream", "job": job, "stages": [], "minutes": 60.0,
-                                   "ring_capacity": 256, "min_fill": 1}, timeout_s=60, wait_busy_s=30)  # fmt: skip
+            c.train_start(source="stream", job=job, stages=[], minutes=60.0, ring_capacity=256, min_fill=1,
+                          timeout_s=60, wait_busy_s=30)  # fmt: skip
             for f in feeders[:k]:
-                f.call("feed", {"action": "start", "nn": nn.endpoint})
+                f.feed(action="start", nn=nn.endpoint)
             time.sleep(warm_s)
-            n0 = c.call("train_status")[0]["stream"]["received"]
+            n0 = c.train_status()["stream"]["received"]
             t0 = time.monotonic()
             time.sleep(window_s)
-            n1 = c.call("train_status")[0]["stream"]["received"]
+            n1 = c.train_status()["stream"]["received"]
             r = (n1 - n0) / (time.monotonic() - t0)
             for f in feeders[:k]:
-                f.call("feed", {"action": "stop"})
-            c.call("train_stop")
+                f.feed(action="stop")
+            c.train_stop()
             time.sleep(0.5)
             return r
 

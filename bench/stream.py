@@ -42,17 +42,17 @@ NN_CFG = {
 FEEDER = r"""
 import sys, time, numpy as np
 sys.path.insert(0, sys.argv[3])
-from protocol.client import Client
+from protocol.typed import NNClient
 from scene_server.feeder import frame_request
 d = np.load(sys.argv[2], allow_pickle=False)
 imgs, uvs, viss, K = d["images"], d["uv"], d["vis"], d["K"]
-c = Client(sys.argv[1])
+c = NNClient(sys.argv[1])
 i = 0
 extra = {k: v for k, v in __import__("json").loads(sys.argv[4]).items()}
 while True:
     j = i % len(imgs)
     args, bufs = frame_request(f"feed:{i}", K, uvs[j], viss[j], imgs[j], None, None, extra)
-    while not c.call("train_frame", args, bufs)[0].get("accepted", True):
+    while not c.train_frame(**args, **bufs).get("accepted", True):
         time.sleep(0.02)
     i += 1
 """
@@ -105,7 +105,7 @@ def run_socket(frames: Path, warm_s: float, window_s: float) -> float:
     import json
 
     from clients.services import start
-    from protocol.client import Client
+    from protocol.typed import NNClient
 
     nn = start("nn_server")
     feeder = None
@@ -113,8 +113,8 @@ def run_socket(frames: Path, warm_s: float, window_s: float) -> float:
         feeder = subprocess.Popen(
             [sys.executable, "-c", FEEDER, nn.endpoint, str(frames), str(REPO), json.dumps(NN_CFG)], cwd=REPO
         )
-        c = Client(nn.endpoint)
-        rate = _steps_rate(lambda: c.call("train_status", timeout_s=15.0)[0]["step"], warm_s, window_s)
+        c = NNClient(nn.endpoint)
+        rate = _steps_rate(lambda: c.train_status(timeout_s=15.0)["step"], warm_s, window_s)
         c.close()
         return rate
     finally:

@@ -23,7 +23,7 @@ import numpy as np
 import zmq
 from _common import REPO, emit, median_ratio
 
-from protocol.client import Client
+from protocol.typed import SceneClient
 
 BARE_SERVER = r"""
 import os, sys, zmq
@@ -80,10 +80,11 @@ def _start_bare(core: int) -> tuple[subprocess.Popen, str]:
     return p, f"tcp://127.0.0.1:{int(p.stdout.readline())}"
 
 
-def run_keyloc(client: Client, image: np.ndarray, kp: np.ndarray, seconds: float) -> float:
+def run_keyloc(client: SceneClient, image: np.ndarray, kp: np.ndarray, seconds: float) -> float:
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        _, bufs = client.call("echo", {"hash": False}, {"image": image, "keypoints": kp})
+        # the same frames as bare_frames below (header args {"hash": false}, then image, keypoints), new id aside
+        _, bufs = client.echo({"image": image, "keypoints": kp}, hash=False)
         assert bufs["image"].shape == image.shape
         n += 1
     return n / (time.perf_counter() - t0)
@@ -120,7 +121,7 @@ def main() -> None:
 
     kp_proc, kp_ep = _start_keyloc(server_core)
     bare_proc, bare_ep = _start_bare(server_core)
-    client = Client(kp_ep)
+    client = SceneClient(kp_ep)
     sock = zmq.Context.instance().socket(zmq.REQ)
     sock.connect(bare_ep)
     try:

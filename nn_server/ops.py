@@ -581,26 +581,3 @@ class NNOps:
         svc.register("train_stop", self.handle_train_stop, idempotent=True, long=False)
         svc.register("lease", self.handle_lease, idempotent=False, long=False)
         svc.info_extra = self.info_extra
-
-
-# ----- in-process use ---------------------------------------------------------------------------------------
-# bench/predict.py calls the ops in its own process, without a service: they act on one NNOps made on first
-# use (never the service's own, which build_service makes).
-
-_in_process: NNOps | None = None
-
-
-def _local() -> NNOps:
-    global _in_process
-    if _in_process is None:
-        _in_process = NNOps()
-        atexit.register(_in_process.close)
-    return _in_process
-
-
-def handle_load(args: dict, buffers: dict) -> tuple[dict, dict]:
-    return _local().handle_load(args, buffers)
-
-
-def handle_predict(args: dict, buffers: dict) -> tuple[dict, dict]:
-    return _local().handle_predict(args, buffers)
