@@ -30,6 +30,8 @@ import sys
 import time
 from pathlib import Path
 
+from clients import args as cli
+
 # Network presets: the default is sized for a 2-core CPU and a few minutes of training; tiny is for tests.
 NETS = {
     "default": {"pool": 3600, "two_stage": {}},
@@ -49,12 +51,8 @@ GOALS = {"pck5_visible": 0.95, "add_0.1d": 0.9, "minutes_total": 10.0}
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "demo",
-        help="the main job end to end on the bundled object: seed, pool, train both stages, evaluate, report",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "the main job end to end on the bundled object: seed, pool, train both stages, evaluate, report"
+    p = cli.add_command(subparsers, "demo", summary, __doc__)
     p.add_argument("--minutes", type=float, default=6.0, help="training budget in minutes (default 6)")
     p.add_argument("--out", default=None, help="output folder (default runs/demo-<UTC time>/)")
     p.add_argument("--net", choices=sorted(NETS), default="default", help="network preset (default: default)")

@@ -29,14 +29,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from clients import args as cli
+
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "evaluate",
-        help="run predict over a BOP dataset and write metrics.json, estimates.csv, report.md and plots",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "run predict over a BOP dataset and write metrics.json, estimates.csv, report.md and plots"
+    p = cli.add_command(subparsers, "evaluate", summary, __doc__)
     p.add_argument("--model", required=True, nargs="+", help="checkpoint(s); several = one run each")
     p.add_argument("--dataset", required=True, help="BOP / keyloc dataset folder")
     p.add_argument("--keypoints", required=True, help="keypoint-set file the model(s) were trained on")

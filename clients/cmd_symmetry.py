@@ -25,14 +25,12 @@ import json
 import sys
 from pathlib import Path
 
+from clients import args as cli
+
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser(
-        "symmetry",
-        help="detect, check and declare the symmetries of a mesh (sidecar JSON or BOP models_info)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    summary = "detect, check and declare the symmetries of a mesh (sidecar JSON or BOP models_info)"
+    p = cli.add_command(subparsers, "symmetry", summary, __doc__)
     sub = p.add_subparsers(dest="action", metavar="ACTION")
     sub.required = True
     common = argparse.ArgumentParser(add_help=False)

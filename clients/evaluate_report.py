@@ -8,6 +8,7 @@ lives on the client side so that the core package needs neither matplotlib nor a
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -91,159 +92,144 @@ def _header_markdown(metrics: dict) -> list[str]:
     ]
 
 
-def _pose_table_markdown(runs: dict) -> list[str]:
+def _fmt3(v) -> str:
+    return _fmt(v, 1, 3)
+
+
+def _row(cells) -> str:
+    """One markdown table row: "| a | b | c |"."""
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def _table_head(title: str, header: str) -> list[str]:
+    """A section of report.md up to its table's first row: "## title", the header line (the column names, as
+    _row writes them) and the separator."""
+    return ["", f"## {title}", "", header, "|" + "---|" * (header.count("|") - 1)]
+
+
+def _mean_median(e: dict, key: str, scale: float = 1.0) -> str:
+    return f"{_fmt(e[key]['mean'], scale)} / {_fmt(e[key]['median'], scale)}"
+
+
+def _run_table(title: str, header: str, notes: tuple[str, ...] = ()):
+    """The report.md section of a table of one row per run, from the function that gives a run's cells
+    (cells(label, run) -> list, None to leave the run out): `markdown(runs) -> lines`; notes follow the table."""
+
+    def table(cells):
+        @functools.wraps(cells)
+        def markdown(runs: dict) -> list[str]:
+            rows = [cells(label, r) for label, r in runs.items()]
+            return [*_table_head(title, header), *(_row(c) for c in rows if c is not None), *notes]
+
+        return markdown
+
+    return table
+
+
+@_run_table(
+    "Pose errors by run (layout of the thesis's Table 5.9)",
+    "| run | PnP | success | ADD mean / med (mm) | ACPD (mm) | MCPD (mm) | RE mean / med (°) | "
+    "TE mean / med (mm) | IoU | RPErr (px) | reproj (px) | NEES (6 if cov6 is consistent) |",
+)
+def _pose_table_markdown(label: str, r: dict) -> list:
     """Pose errors by run, laid out like the thesis's Table 5.9."""
-    lines = [
-        "",
-        "## Pose errors by run (layout of the thesis's Table 5.9)",
-        "",
-        "| run | PnP | success | ADD mean / med (mm) | ACPD (mm) | MCPD (mm) | RE mean / med (°) | "
-        "TE mean / med (mm) | IoU | RPErr (px) | reproj (px) | NEES (6 if cov6 is consistent) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for label, r in runs.items():
-        a, e = r["aggregate"], r["aggregate"]["errors"]
-        lines.append(
-            f"| {label} | {r['config'].get('pnp')} | {a['n_success']}/{a['n_targets']} | "
-            f"{_fmt(e['add_m']['mean'], 1e3)} / {_fmt(e['add_m']['median'], 1e3)} | "
-            f"{_fmt(e['acpd_m']['mean'], 1e3)} | {_fmt(e['mcpd_m']['mean'], 1e3)} | "
-            f"{_fmt(e['re_deg']['mean'])} / {_fmt(e['re_deg']['median'])} | "
-            f"{_fmt(e['te_m']['mean'], 1e3)} / {_fmt(e['te_m']['median'], 1e3)} | {_fmt(e['iou']['mean'], 1, 3)} | "
-            f"{_fmt(e['rperr_px']['mean'])} | {_fmt(e['reproj_err_px']['mean'])} | {_fmt(e['nees']['mean'])} |"
-        )
-    return lines
+    a, e = r["aggregate"], r["aggregate"]["errors"]
+    cells = [label, r["config"].get("pnp"), f"{a['n_success']}/{a['n_targets']}"]
+    cells += [_mean_median(e, "add_m", 1e3), _fmt(e["acpd_m"]["mean"], 1e3), _fmt(e["mcpd_m"]["mean"], 1e3)]
+    cells += [_mean_median(e, "re_deg"), _mean_median(e, "te_m", 1e3), _fmt3(e["iou"]["mean"])]
+    return cells + [_fmt(e[k]["mean"]) for k in ("rperr_px", "reproj_err_px", "nees")]
 
 
-def _keypoint_table_markdown(runs: dict) -> list[str]:
-    """Keypoints and recall by run, laid out like the thesis's Table 5.10, with what its columns mean."""
-    lines = [
-        "",
-        "## Keypoints and recall by run (layout of the thesis's Table 5.10)",
-        "",
-        "| run | RE (°) | TE (mm) | RPErr (px) | IoU | OKS | PCK in-frame | PCK visible | AP0.5 (OKS) | "
-        "ADD(-S) 0.1d | ADD 0.1d | ADI 0.1d | BOP AR |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for label, r in runs.items():
-        a, e, k, rc = (
-            r["aggregate"],
-            r["aggregate"]["errors"],
-            r["aggregate"]["keypoints"],
-            r["aggregate"]["recall"],
-        )
-        b = a["bop19"]
-        ar = b.get("ar", None)
-        ar_txt = _fmt(ar, 1, 3) if ar is not None else f"{_fmt(np.mean([b['ar_mssd'], b['ar_mspd']]), 1, 3)}*"
-        lines.append(
-            f"| {label} | {_fmt(e['re_deg']['mean'])} | {_fmt(e['te_m']['mean'], 1e3)} | "
-            f"{_fmt(e['rperr_px']['mean'])} | {_fmt(e['iou']['mean'], 1, 3)} | {_fmt(a['oks_mean'], 1, 3)} | "
-            f"{_fmt(k['pck_bbox005'], 1, 3)} | {_fmt(k['pck_bbox005_visible'], 1, 3)} | "
-            f"{_fmt(a['ap50']['oks'], 1, 3)} | {_fmt(rc['ad_0.1d'], 1, 3)} | {_fmt(rc['add_0.1d'], 1, 3)} | "
-            f"{_fmt(rc['adi_0.1d'], 1, 3)} | {ar_txt} |"
-        )
-    lines += [
+@_run_table(
+    "Keypoints and recall by run (layout of the thesis's Table 5.10)",
+    "| run | RE (°) | TE (mm) | RPErr (px) | IoU | OKS | PCK in-frame | PCK visible | AP0.5 (OKS) | "
+    "ADD(-S) 0.1d | ADD 0.1d | ADI 0.1d | BOP AR |",
+    notes=(
         "",
         "PCK: thesis definition, correct within 0.05 × the bbox_obj diagonal, over in-frame GT keypoints (occluded "
         "included, as DREAM) and over visible ones. AP0.5: keyloc's reading of the thesis (frames ranked by mean "
         "keypoint score, true positive when OKS ≥ 0.5, COCO 101-point AP). BOP AR: mean of AR_VSD, AR_MSSD and "
         "AR_MSPD; * = without VSD (no depth), mean of AR_MSSD and AR_MSPD only.",
-    ]
-    return lines
+    ),
+)
+def _keypoint_table_markdown(label: str, r: dict) -> list:
+    """Keypoints and recall by run, laid out like the thesis's Table 5.10, with what its columns mean."""
+    a = r["aggregate"]
+    e, k, rc, b = a["errors"], a["keypoints"], a["recall"], a["bop19"]
+    ar = b.get("ar", None)
+    ar_txt = _fmt3(ar) if ar is not None else f"{_fmt3(np.mean([b['ar_mssd'], b['ar_mspd']]))}*"
+    cells = [label, _fmt(e["re_deg"]["mean"]), _fmt(e["te_m"]["mean"], 1e3), _fmt(e["rperr_px"]["mean"])]
+    cells += [_fmt3(v) for v in (e["iou"]["mean"], a["oks_mean"], k["pck_bbox005"], k["pck_bbox005_visible"])]
+    cells += [_fmt3(v) for v in (a["ap50"]["oks"], rc["ad_0.1d"], rc["add_0.1d"], rc["adi_0.1d"])]
+    return [*cells, ar_txt]
 
 
-def _recall_table_markdown(runs: dict) -> list[str]:
+@_run_table(
+    "BOP'19, DREAM and other recalls",
+    "| run | AR_MSSD | AR_MSPD | AR_VSD | DREAM PCK AUC | DREAM ADD AUC (keypoints) | "
+    "ADD AUC (model points) | proj 5 px | 5°5cm | 2°2cm | success |",
+)
+def _recall_table_markdown(label: str, r: dict) -> list:
     """BOP'19 AR, DREAM's AUCs and the other recalls by run."""
-    lines = [
-        "",
-        "## BOP'19, DREAM and other recalls",
-        "",
-        "| run | AR_MSSD | AR_MSPD | AR_VSD | DREAM PCK AUC | DREAM ADD AUC (keypoints) | "
-        "ADD AUC (model points) | proj 5 px | 5°5cm | 2°2cm | success |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for label, r in runs.items():
-        a, b, rc = r["aggregate"], r["aggregate"]["bop19"], r["aggregate"]["recall"]
-        lines.append(
-            f"| {label} | {_fmt(b['ar_mssd'], 1, 3)} | {_fmt(b['ar_mspd'], 1, 3)} | {_fmt(b.get('ar_vsd'), 1, 3)} | "
-            f"{_fmt(a['keypoints']['dream_pck_auc'], 1, 4)} | "
-            f"{_fmt(a['dream_add_auc_keypoints']['add_auc'], 1, 4)} | "
-            f"{_fmt(a['dream_add_auc_model_points']['add_auc'], 1, 4)} | {_fmt(rc['proj_5px'], 1, 3)} | "
-            f"{_fmt(rc['5deg_5cm'], 1, 3)} | {_fmt(rc['2deg_2cm'], 1, 3)} | {_fmt(a['success_rate'], 1, 3)} |"
-        )
-    return lines
+    a, b, rc = r["aggregate"], r["aggregate"]["bop19"], r["aggregate"]["recall"]
+    aucs = [a["keypoints"]["dream_pck_auc"]]
+    aucs += [a[f"dream_add_auc_{p}"]["add_auc"] for p in ("keypoints", "model_points")]
+    cells = [label, *(_fmt3(v) for v in (b["ar_mssd"], b["ar_mspd"], b.get("ar_vsd")))]
+    cells += [_fmt(v, 1, 4) for v in aucs]
+    return cells + [_fmt3(v) for v in (rc["proj_5px"], rc["5deg_5cm"], rc["2deg_2cm"], a["success_rate"])]
 
 
 def _pck_at_c_markdown(runs: dict) -> list[str]:
     """The numbers behind PK-ROKED's Fig. 3; the thresholds are the first run's (every run has the same)."""
     first = next(iter(runs.values()))["aggregate"]["keypoints"]
-    lines = [
-        "",
-        "## PCK@c (PK-ROKED Fig. 3; pck_at_c.png)",
-        "",
-        "| c (px) | " + " | ".join(str(c) for c in first["pck_at_c"]["c_px"]) + " |",
-        "|---|" + "---|" * len(first["pck_at_c"]["c_px"]),
-    ]
+    lines = _table_head("PCK@c (PK-ROKED Fig. 3; pck_at_c.png)", _row(["c (px)", *first["pck_at_c"]["c_px"]]))
     for label, r in runs.items():
         v = r["aggregate"]["keypoints"]["pck_at_c"]["pck"]
-        lines.append(f"| {label} | " + " | ".join(_fmt(x, 1, 3) for x in (v or [None] * 21)) + " |")
+        lines.append(_row([label, *map(_fmt3, v or [None] * 21)]))
     return lines
 
 
 def _precision_at_s_markdown(runs: dict) -> list[str]:
     """The numbers behind PK-ROKED's Fig. 4 with both ideal curves; s and the ideals are the first run's."""
     ps = next(iter(runs.values()))["aggregate"]["keypoints"]["precision_at_s"]
-    lines = [
-        "",
-        "## precision@s (PK-ROKED Fig. 4; precision_at_s.png)",
-        "",
-        "| s | " + " | ".join(f"{s:g}" for s in ps["s"]) + " |",
-        "|---|" + "---|" * len(ps["s"]),
-        "| ideal 1 − exp(−s²/2) | " + " | ".join(_fmt(x, 1, 3) for x in ps["ideal_chi2"]) + " |",
-        "| ideal erf(s/√2) | " + " | ".join(_fmt(x, 1, 3) for x in ps["ideal_erf"]) + " |",
-    ]
+    lines = _table_head(
+        "precision@s (PK-ROKED Fig. 4; precision_at_s.png)", _row(["s", *(f"{s:g}" for s in ps["s"])])
+    )
+    lines.append(_row(["ideal 1 − exp(−s²/2)", *map(_fmt3, ps["ideal_chi2"])]))
+    lines.append(_row(["ideal erf(s/√2)", *map(_fmt3, ps["ideal_erf"])]))
     for label, r in runs.items():
         p = r["aggregate"]["keypoints"]["precision_at_s"]
-        lines.append(
-            f"| {label} (radius s) | " + " | ".join(_fmt(x, 1, 3) for x in (p["chi2"] or [None] * 12)) + " |"
-        )
-        lines.append(
-            f"| {label} (erf radius) | " + " | ".join(_fmt(x, 1, 3) for x in (p["erf"] or [None] * 12)) + " |"
-        )
+        lines.append(_row([f"{label} (radius s)", *map(_fmt3, p["chi2"] or [None] * 12)]))
+        lines.append(_row([f"{label} (erf radius)", *map(_fmt3, p["erf"] or [None] * 12)]))
     return lines
 
 
-def _confidence_markdown(runs: dict) -> list[str]:
-    lines = [
-        "",
-        "## Pose confidence (confidence_roc.png)",
-        "",
-        "| run | fitted | threshold | correct kept | wrong flagged | correct / wrong / no pose | "
-        "wrong or no pose flagged | ROC AUC | wrong flagged at ≤ 5 % false alarm (τ set here) | absent flagged |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for label, r in runs.items():
-        c = r["aggregate"].get("confidence") or {}
-        if not c.get("available"):
-            continue
-        roc = c["roc"]
-        ab = c.get("absent")
-        lines.append(
-            f"| {label} | {'yes' if c['fitted'] else 'no (χ² test)'} | {_fmt(c['threshold'], 1, 3)} | "
-            f"{_fmt(c['correct_kept'], 1, 3)} | {_fmt(c['wrong_flagged'], 1, 3)} | "
-            f"{c['n_correct']} / {c['n_wrong']} / {c['n_no_pose']} | {_fmt(c['wrong_or_no_pose_flagged'], 1, 3)} | "
-            f"{_fmt(roc['auc'], 1, 3)} | {_fmt(roc['detection_at_5pct'], 1, 3)} | "
-            + ("–" if ab is None else f"{_fmt(ab['flagged'], 1, 3)} of {ab['n_images']}")
-            + " |"
-        )
-    lines += [
+@_run_table(
+    "Pose confidence (confidence_roc.png)",
+    "| run | fitted | threshold | correct kept | wrong flagged | correct / wrong / no pose | "
+    "wrong or no pose flagged | ROC AUC | wrong flagged at ≤ 5 % false alarm (τ set here) | absent flagged |",
+    notes=(
         "",
         "Correct: ADD(-S) < 0.1 d; wrong: a pose with ADD(-S) ≥ 0.1 d; no pose: PnP or the localiser found none "
         "(always flagged). `valid` = enough inliers and score ≥ threshold (docs/guide/convert.md, Pose confidence); "
         "the threshold is the model's, set on validation poses for a 5 % false-alarm rate, unless fitted on this "
         "set (--fit-confidence; then the figures are in-sample). The ROC sweeps the threshold over the poses; its "
         "5 % column is the best detection at ≤ 5 % false alarm with τ chosen on this set.",
-    ]
-    return lines
+    ),
+)
+def _confidence_markdown(label: str, r: dict) -> list | None:
+    """The pose confidence by run (runs without one are left out)."""
+    c = r["aggregate"].get("confidence") or {}
+    if not c.get("available"):
+        return None
+    roc = c["roc"]
+    ab = c.get("absent")
+    cells = [label, "yes" if c["fitted"] else "no (χ² test)"]
+    cells += [_fmt3(c[k]) for k in ("threshold", "correct_kept", "wrong_flagged")]
+    cells.append(f"{c['n_correct']} / {c['n_wrong']} / {c['n_no_pose']}")
+    cells += [_fmt3(v) for v in (c["wrong_or_no_pose_flagged"], roc["auc"], roc["detection_at_5pct"])]
+    cells.append("–" if ab is None else f"{_fmt3(ab['flagged'])} of {ab['n_images']}")
+    return cells
 
 
 # ---------------------------------------------------------------------------------------------- plots
@@ -274,20 +260,21 @@ def write_plots(out: Path, metrics: dict) -> list[Path]:
     return written
 
 
+def _axes(ax, title: str, xlabel: str, ylabel: str, xlim: tuple, legend: int | None = 7) -> None:
+    """A plot's axes: labels, x limits (y: 0 to 1.02), title, a light grid and, unless legend is None, the
+    legend in that font size."""
+    ax.set(xlabel=xlabel, ylabel=ylabel, ylim=(0, 1.02), xlim=xlim, title=title)
+    ax.grid(alpha=0.3)
+    if legend is not None:
+        ax.legend(fontsize=legend)
+
+
 def _plot_pck_at_c(ax, runs: dict) -> None:
     for label, r in runs.items():
         k = r["aggregate"]["keypoints"]["pck_at_c"]
         if k["pck"] is not None:
             ax.plot(k["c_px"], k["pck"], marker="o", ms=3, label=label)
-    ax.set(
-        xlabel="threshold c (px)",
-        ylabel="PCK@c (in-frame keypoints)",
-        ylim=(0, 1.02),
-        xlim=(0, 20),
-        title="PCK@c (PK-ROKED Fig. 3)",
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _axes(ax, "PCK@c (PK-ROKED Fig. 3)", "threshold c (px)", "PCK@c (in-frame keypoints)", (0, 20))
 
 
 def _plot_precision_at_s(ax, runs: dict) -> None:
@@ -303,15 +290,7 @@ def _plot_precision_at_s(ax, runs: dict) -> None:
             ax.plot(
                 s, p["erf"], marker="x", ms=3, ls="--", color=line.get_color(), label=f"{label} (erf radius)"
             )
-    ax.set(
-        xlabel="sigma multiplier s",
-        ylabel="precision@s",
-        ylim=(0, 1.02),
-        xlim=(0, 3.05),
-        title="precision@s (PK-ROKED Fig. 4)",
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6)
+    _axes(ax, "precision@s (PK-ROKED Fig. 4)", "sigma multiplier s", "precision@s", (0, 3.05), legend=6)
 
 
 def _plot_add_accuracy(ax, runs: dict, diameters_m: list) -> None:
@@ -322,15 +301,8 @@ def _plot_add_accuracy(ax, runs: dict, diameters_m: list) -> None:
     diams = sorted({round(d * 100, 3) for d in diameters_m})
     for d in diams:
         ax.axvline(d, color="grey", ls=":", lw=1)
-    ax.set(
-        xlabel="ADD threshold (mm)" + (" (dotted: 0.1 d)" if diams else ""),
-        ylabel="accuracy (fraction of targets)",
-        ylim=(0, 1.02),
-        xlim=(0, 100),
-        title="ADD accuracy vs threshold",
-    )
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    xlabel = "ADD threshold (mm)" + (" (dotted: 0.1 d)" if diams else "")
+    _axes(ax, "ADD accuracy vs threshold", xlabel, "accuracy (fraction of targets)", (0, 100))
 
 
 def _plot_confidence_roc(ax, runs: dict) -> None:
@@ -346,14 +318,14 @@ def _plot_confidence_roc(ax, runs: dict) -> None:
             ax.plot([c["false_alarm"]], [c["wrong_flagged"]], "o", color=line.get_color(), ms=5)
     ax.axvline(0.05, color="grey", ls=":", lw=1)
     ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls="--")
-    ax.set(
-        xlabel="correct poses flagged (false alarm)",
-        ylabel="wrong poses flagged (ADD(-S) ≥ 0.1 d)",
-        xlim=(0, 1),
-        ylim=(0, 1.02),
-        title="Pose confidence ROC (dot: the model's threshold)",
-    )
-    ax.grid(alpha=0.3)
+    title = "Pose confidence ROC (dot: the model's threshold)"
     # no run with a confidence: an empty legend would only warn
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=7)
+    legend = 7 if ax.get_legend_handles_labels()[0] else None
+    _axes(
+        ax,
+        title,
+        "correct poses flagged (false alarm)",
+        "wrong poses flagged (ADD(-S) ≥ 0.1 d)",
+        (0, 1),
+        legend,
+    )

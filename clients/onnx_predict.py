@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from clients.predictor import PredictConfig, Predictor
-from keyloc.affine import crop_affine_for_box, crop_to_image, resize_affine, warp
+from keyloc.affine import crop_affine_for_box, resize_affine, warp
 from keyloc.convert.estimate import (
     TWO_STAGE_MIN_SCORE,
     PnPSpec,
@@ -36,6 +36,7 @@ from keyloc.convert.estimate import (
     solve_in_process,
     two_stage_spec,
 )
+from keyloc.convert.two_stage import TwoStageFlow, predict_reply
 from keyloc.decode import binned_scale, decode_centres, decode_softmax, detection_to_image, softmax_mixture
 from keyloc.formats.onnx import (
     FILES,
@@ -62,9 +63,9 @@ def _threads() -> int:
     return max(1, int(n)) if n else 0
 
 
-class OnnxTwoStage(ExportManifest):
-    """The three graphs of an export folder with the rules that join them (the numpy twin of TwoStage); the
-    manifest's fields are ExportManifest's attributes."""
+class OnnxTwoStage(ExportManifest, TwoStageFlow):
+    """The three graphs of an export folder with the rules that join them (the numpy twin of TwoStage; predict
+    is TwoStageFlow's, as TwoStage's is); the manifest's fields are ExportManifest's attributes."""
 
     def __init__(self, folder: Path, man: dict, sessions: dict) -> None:
         super().__init__(folder, man)
@@ -141,54 +142,6 @@ class OnnxTwoStage(ExportManifest):
         uv_t, score_t = decode_softmax(logits, self.stride, decoder or self.decoder)
         _, cov = softmax_mixture(logits, self.stride)
         return {"uv": uv_t.mean(axis=0), "cov": cov, "score": score_t.mean(axis=0), "logits": logits}
-
-    def predict(
-        self,
-        image: np.ndarray,
-        box: np.ndarray | None = None,
-        t: int = 20,
-        seed: int = 0,
-        decoder: str | None = None,
-        calibrated: bool = True,
-    ) -> dict:
-        """TwoStage.predict: keypoints (image px) with covariances (image px^2) from the caller's box, else the
-        localiser's best detection; found False when its score is below min_score."""
-        t0 = time.perf_counter()
-        loc_score = None
-        source = "caller"
-        if box is None:
-            dets = self.localize(image, top_k=1)
-            loc_score = dets[0]["score"] if dets else 0.0
-            if not dets or loc_score < self.min_score:
-                return {
-                    "found": False,
-                    "reason": f"the localiser's best score {loc_score:.3f} is below {self.min_score} "
-                    "(object absent, or not recognisable)",
-                    "box": None,
-                    "box_source": "localizer",
-                    "localizer_score": loc_score,
-                    "timing_ms": {"localizer": 1e3 * (time.perf_counter() - t0)},
-                }
-            box = dets[0]["box"]
-            source = "localizer"
-        t1 = time.perf_counter()
-        crop, A = self.crop(image, np.asarray(box, np.float64))
-        r = self.keypoints_in_crop(crop, t, seed, decoder)
-        uv, cov = crop_to_image(A, r["uv"], r["cov"])
-        scale = self.calibration_scale(r["score"]) if calibrated else 1.0
-        t2 = time.perf_counter()
-        return {
-            "found": True,
-            "reason": None,
-            "box": [float(v) for v in box],
-            "box_source": source,
-            "localizer_score": loc_score,
-            "uv": uv,
-            "cov": cov * np.reshape(scale, (-1, 1, 1)),
-            "cov_scale": scale,
-            "score": r["score"],
-            "timing_ms": {"localizer": 1e3 * (t1 - t0), "keypoints": 1e3 * (t2 - t1)},
-        }
 
     def calibration_scale(self, score: np.ndarray) -> float | np.ndarray:
         """The covariance scale TwoStage.predict applies: per keypoint by its score's bin when the export has
@@ -277,41 +230,14 @@ class OnnxPredictor(Predictor):
         decoder = self.nn_args.get("decoder") or m.decoder
         t0 = time.perf_counter()
         r = m.predict(np.ascontiguousarray(image), box, t=t, seed=self.seed, decoder=decoder)
-        res: dict = {
-            "found": r["found"],
-            "reason": r["reason"],
-            "box": r["box"],
-            "box_source": r["box_source"],
-            "localizer_score": r["localizer_score"],
-            "model": {
-                "name": "two_stage",
-                "runtime": "onnx",
-                "step": m.step,
-                "keypoints_sha256": m.keypoints_sha256,
-                "prior_used": False,
-            },
-            "keypoints": [],
+        info = {
+            "name": "two_stage",
+            "runtime": "onnx",
+            "step": m.step,
+            "keypoints_sha256": m.keypoints_sha256,
+            "prior_used": False,
         }
-        if r["found"]:
-            res["keypoints"] = [
-                {
-                    "name": m.keypoint_names[j],
-                    "uv": r["uv"][j].tolist(),
-                    "cov": r["cov"][j].tolist(),
-                    "score": float(r["score"][j]),
-                    "visible_pred": bool(r["score"][j] >= 0.1),
-                }
-                for j in range(len(r["uv"]))
-            ]
-            sc = np.asarray(r["cov_scale"], np.float64)
-            res["covariance"] = {
-                "method": "softmax",
-                "calibrated": bool(np.any(sc != 1.0)),
-                "scale": sc.tolist() if sc.ndim else float(sc),
-                "t": t,
-                "seed": self.seed,
-                "units": "px^2, image frame",
-            }
+        res = predict_reply(r, info, m.keypoint_names, t, self.seed)
         res["timing_ms"] = {**r["timing_ms"], "total": 1e3 * (time.perf_counter() - t0)}
         return res
 

@@ -2,7 +2,27 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+
+def rot_x(a: float) -> np.ndarray:
+    """The rotation by a radians about x."""
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    """The rotation by a radians about y."""
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    """The rotation by a radians about z."""
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def uniform_rotation(rng: np.random.Generator) -> np.ndarray:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from keyloc.convert.two_stage import predict_reply
 from keyloc.decode import DECODERS
 from protocol import validate as V
 from protocol.errors import OpError
@@ -319,15 +320,8 @@ class TwoStageModel(ServedModel):
         t0 = time.perf_counter()
         with m.kp.lock, m.loc.lock:
             r = m.predict(image, box, t=t, seed=seed, decoder=decoder, calibrated=calibrated)
-        res: dict = {
-            "found": r["found"],
-            "reason": r["reason"],
-            "box": r["box"],
-            "box_source": r["box_source"],
-            "localizer_score": r["localizer_score"],
-            "model": {"name": "two_stage", "step": m.kp.step_count, "keypoints_sha256": m.keypoints_sha256},
-        }
-        res.update(_predicted_keypoints(r, m.keypoint_names, t, seed))
+        info = {"name": "two_stage", "step": m.kp.step_count, "keypoints_sha256": m.keypoints_sha256}
+        res = predict_reply(r, info, m.keypoint_names, t, seed)
         timing = dict(r["timing_ms"])
         timing["total"] = 1e3 * (time.perf_counter() - t0)
         res["timing_ms"] = timing
@@ -345,30 +339,3 @@ def _predict_inputs(args: dict, buffers: dict, m: TwoStage) -> tuple[np.ndarray,
     if sha and sha != m.keypoints_sha256:
         raise _bad("keypoints_sha256", f"the model was trained for keypoint set {m.keypoints_sha256}")
     return np.ascontiguousarray(image), box
-
-
-def _predicted_keypoints(r: dict, names: list, t: int, seed: int) -> dict:
-    """predict's `keypoints` (and, when the object was found, `covariance`) from TwoStage.predict's result."""
-    if not r["found"]:
-        return {"keypoints": []}
-    sc = np.asarray(r["cov_scale"], np.float64)
-    return {
-        "keypoints": [
-            {
-                "name": names[j],
-                "uv": r["uv"][j].tolist(),
-                "cov": r["cov"][j].tolist(),
-                "score": float(r["score"][j]),
-                "visible_pred": bool(r["score"][j] >= 0.1),
-            }
-            for j in range(len(r["uv"]))
-        ],
-        "covariance": {
-            "method": "softmax",
-            "calibrated": bool(np.any(sc != 1.0)),
-            "scale": sc.tolist() if sc.ndim else float(sc),
-            "t": t,
-            "seed": seed,
-            "units": "px^2, image frame",
-        },
-    }

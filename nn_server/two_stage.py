@@ -42,8 +42,8 @@ import torch
 from keyloc.affine import (
     box_from_centre_size,  # noqa: F401  (kept importable here)
     crop_affine_for_box,
-    crop_to_image,
 )
+from keyloc.convert.two_stage import TwoStageFlow
 from keyloc.decode import (
     DECODERS,  # noqa: F401  (kept importable here)
     LOCALIZER_STRIDE,
@@ -97,7 +97,14 @@ def _images_to_tensor(trainer: Trainer, images: np.ndarray) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last) if trainer.channels_last else x.contiguous()
 
 
-class TwoStage:
+def _batch_tensors(trainer: Trainer, a: dict, keys: tuple[str, ...]) -> dict:
+    """A trainer's batch from a Sampler's numpy arrays: "x" from a["images"], then a[key] on its device."""
+    out = {"x": _images_to_tensor(trainer, a["images"])}
+    out.update({k: torch.from_numpy(a[k]).to(trainer.device) for k in keys})
+    return out
+
+
+class TwoStage(TwoStageFlow):
     """The localiser and the keypoint network with the rules that join them (module doc)."""
 
     def __init__(
@@ -156,6 +163,10 @@ class TwoStage:
         return self.kp.keypoints_sha256
 
     @property
+    def min_score(self) -> float:
+        return self.config.min_score
+
+    @property
     def crop_hw(self) -> tuple[int, int]:
         return self.config.crop_size, self.config.crop_size
 
@@ -164,38 +175,26 @@ class TwoStage:
     def keypoint_sample(self, view, rng: np.random.Generator, backdrops: CP.Backdrops, others=None):
         return self.sampler.keypoint_sample(view, rng, backdrops, others)
 
+    def keypoint_tensors(self, a: dict) -> dict:
+        """The keypoint trainer's batch from Sampler.keypoint_arrays' numpy arrays."""
+        return _batch_tensors(self.kp, a, ("uv", "valid"))
+
     def keypoint_batch(
         self, views: list, rng: np.random.Generator, backdrops: CP.Backdrops, others=None
     ) -> dict:
         return self.keypoint_tensors(self.sampler.keypoint_arrays(views, rng, backdrops, others))
 
-    def keypoint_tensors(self, a: dict) -> dict:
-        """The keypoint trainer's batch from Sampler.keypoint_arrays' numpy arrays."""
-        t = self.kp
-        return {
-            "x": _images_to_tensor(t, a["images"]),
-            "uv": torch.from_numpy(a["uv"]).to(t.device),
-            "valid": torch.from_numpy(a["valid"]).to(t.device),
-        }
-
     def localizer_affine(self, image_size: tuple[int, int]) -> np.ndarray:
         return self.sampler.localizer_affine(image_size)
+
+    def localizer_tensors(self, a: dict) -> dict:
+        """The localiser trainer's batch from Sampler.localizer_arrays' numpy arrays."""
+        return _batch_tensors(self.loc, a, ("centre", "size", "present"))
 
     def localizer_batch(
         self, views: list, rng: np.random.Generator, backdrops: CP.Backdrops, others=None
     ) -> dict:
         return self.localizer_tensors(self.sampler.localizer_arrays(views, rng, backdrops, others))
-
-    def localizer_tensors(self, a: dict) -> dict:
-        """The localiser trainer's batch from Sampler.localizer_arrays' numpy arrays."""
-        t = self.loc
-        dev = t.device
-        return {
-            "x": _images_to_tensor(t, a["images"]),
-            "centre": torch.from_numpy(a["centre"]).to(dev),
-            "size": torch.from_numpy(a["size"]).to(dev),
-            "present": torch.from_numpy(a["present"]).to(dev),
-        }
 
     # --------------------------------------------------------------------------------------------- inference
 
@@ -231,59 +230,16 @@ class TwoStage:
         _, cov = softmax_mixture(logits, tr.heatmap.stride)
         return {"uv": uv_t.mean(axis=0), "cov": cov, "score": score_t.mean(axis=0), "logits": logits}
 
-    def predict(
-        self,
-        image: np.ndarray,
-        box: np.ndarray | None = None,
-        t: int = 20,
-        seed: int = 0,
-        decoder: str | None = None,
-        calibrated: bool = True,
-    ) -> dict:
-        """Keypoints in image px with covariances (image px^2) for one image: the caller's box, else the
-        localiser's best detection. {"found", "reason", "box", "box_source", "localizer_score", "uv", "cov",
-        "score", "timing_ms"}; found is False (and uv None) when the localiser's best score is below min_score."""
-        t0 = time.perf_counter()
-        loc_score = None
-        source = "caller"
-        if box is None:
-            dets = self.localize(image, top_k=1)
-            loc_score = dets[0]["score"] if dets else 0.0
-            if not dets or loc_score < self.config.min_score:
-                return {
-                    "found": False,
-                    "reason": f"the localiser's best score {loc_score:.3f} is below {self.config.min_score} "
-                    "(object absent, or not recognisable)",
-                    "box": None,
-                    "box_source": "localizer",
-                    "localizer_score": loc_score,
-                    "timing_ms": {"localizer": 1e3 * (time.perf_counter() - t0)},
-                }
-            box = dets[0]["box"]
-            source = "localizer"
-        t1 = time.perf_counter()
-        crop, A = self.crop(image, np.asarray(box, np.float64))
-        r = self.keypoints_in_crop(crop, t, seed, decoder)
-        uv, cov = crop_to_image(A, r["uv"], r["cov"])
-        scale: float | np.ndarray = 1.0
-        cal = self.kp.calibration if calibrated else {}
+    def calibration_scale(self, score: np.ndarray) -> float | np.ndarray:
+        """The covariance scale predict applies (calibrated=True): per keypoint by its score's bin when the
+        checkpoint has calibration["softmax_bins"] (keyloc.decode.binned_scale), else the global
+        calibration["scales"]["softmax"], else 1."""
+        cal = self.kp.calibration
         if cal.get("softmax_bins"):
-            scale = binned_scale(r["score"], cal["softmax_bins"])
-        elif cal.get("scales", {}).get("softmax"):
-            scale = float(cal["scales"]["softmax"])
-        t2 = time.perf_counter()
-        return {
-            "found": True,
-            "reason": None,
-            "box": [float(v) for v in box],
-            "box_source": source,
-            "localizer_score": loc_score,
-            "uv": uv,
-            "cov": cov * np.reshape(scale, (-1, 1, 1)),
-            "cov_scale": scale,
-            "score": r["score"],
-            "timing_ms": {"localizer": 1e3 * (t1 - t0), "keypoints": 1e3 * (t2 - t1)},
-        }
+            return binned_scale(score, cal["softmax_bins"])
+        if cal.get("scales", {}).get("softmax"):
+            return float(cal["scales"]["softmax"])
+        return 1.0
 
     # --------------------------------------------------------------------------------------------- checkpoint
 

@@ -79,25 +79,23 @@ class Client:
         args: dict | None = None,
         buffers: dict[str, Any] | None = None,
         *,
-        timeout_s: float | None = None,
-        retries: int | None = None,
-        id: str | None = None,
         wait_busy_s: float = 0.0,
+        **options: Any,
     ) -> tuple[dict, dict[str, np.ndarray]]:
         """Send one request and return (result, buffers); raise RemoteError for `ok: false`.
 
-        `wait_busy_s`: when the service answers `busy`, wait its `retry_after_ms` and try again (with a new id),
-        for up to this many seconds in total.
+        options: request's (timeout_s, retries, id). `wait_busy_s`: when the service answers `busy`, wait its
+        `retry_after_ms` and try again (with a new id), for up to this many seconds in total.
         """
         give_up_at = time.monotonic() + wait_busy_s
         while True:
-            reply = self.request(op, args, buffers, timeout_s=timeout_s, retries=retries, id=id)
+            reply = self.request(op, args, buffers, **options)
             if reply.ok:
                 return reply.result, reply.buffers
             err = reply.error
             if err.get("code") == "busy" and time.monotonic() < give_up_at:
                 time.sleep(min(max(err.get("retry_after_ms", 100), 10) * 1e-3, give_up_at - time.monotonic()))
-                id = None
+                options["id"] = None
                 continue
             raise RemoteError(op, err)
 

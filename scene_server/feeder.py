@@ -23,29 +23,24 @@ import time
 
 import numpy as np
 
+from keyloc.formats.pool import PoolView
+
 log = logging.getLogger("keyloc.scene.feeder")
 LEASE_SIZE = 8
 
 
 def view_frame_args(view, job: dict, worker: str, lease: str) -> tuple[dict, dict]:
     """(args, buffers) of the train_frame that carries one pool view (PROTOCOL.md, train_frame kind "view")."""
+    rec = PoolView.record(view)  # the view's fields as the pool index writes them, less the patch's size
+    del rec["size"]
     args = {
         "kind": "view",
         "frame_id": f"{job.get('job_id', '')}:{view.index}",
-        "index": int(view.index),
+        "index": rec.pop("index"),
         "worker": worker,
         "lease": lease,
         "keypoints_sha256": job.get("keypoints_sha256", ""),
-        "origin": [int(view.origin[0]), int(view.origin[1])],
-        "image_size": [int(view.image_size[0]), int(view.image_size[1])],
-        "K": np.asarray(view.K, np.float64).tolist(),
-        "R": np.asarray(view.R, np.float64).tolist(),
-        "t": np.asarray(view.t, np.float64).tolist(),
-        "uv": np.asarray(view.uv, np.float64).tolist(),
-        "z": np.asarray(view.z, np.float64).tolist(),
-        "vis": [int(v) for v in view.vis],
-        "box": [float(v) for v in view.box],
-        "px_count": int(view.px_count),
+        **rec,
     }
     return args, {"rgba": np.ascontiguousarray(view.rgba)}
 

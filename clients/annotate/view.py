@@ -14,26 +14,16 @@ centre's coordinate, as in OpenCV).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from keyloc.geometry import rot_x, rot_y
 from keyloc.pixels import intrinsics
 
 DEFAULT_WIDTH, DEFAULT_HEIGHT, DEFAULT_F = 640, 480, 600.0
 FILL = 0.85  # the initial view fits the bounding sphere in 85 % of the image's smaller side
 ZOOM_LIMITS = (0.05, 20.0)  # distance, as a multiple of the initial distance
-
-
-def rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def orthonormalize(R: np.ndarray) -> np.ndarray:

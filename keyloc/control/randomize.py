@@ -18,11 +18,13 @@ import functools
 import math
 import os
 from dataclasses import dataclass, field
+from typing import Self
 
 import numpy as np
 
-from keyloc.geometry import uniform_rotation  # noqa: F401  (re-exported)
+from keyloc.geometry import rot_x, rot_y, rot_z, uniform_rotation  # noqa: F401  (uniform_rotation re-exported)
 from keyloc.pixels import intrinsics
+from keyloc.plain_json import json_ready
 
 ROTATION_MODES = ("so3", "bounds", "upright")
 BACKGROUND_MODES = ("procedural", "photos", "mixed")
@@ -31,8 +33,23 @@ LIGHT_KINDS = ("directional", "point", "spot")
 PRIMITIVE_KINDS = ("box", "sphere", "cylinder", "capsule")
 
 
+class JsonFields:
+    """What keyloc's JSON dataclasses share: to_json (json_ready of the fields) and the check their from_json
+    makes first (no field the dataclass lacks)."""
+
+    def to_json(self) -> dict:
+        return json_ready(dataclasses.asdict(self))
+
+    @classmethod
+    def check_fields(cls, d: dict) -> None:
+        """ValueError "<class>: unknown fields [...]" when d holds a key that is no field of cls."""
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown fields {sorted(unknown)}")
+
+
 @dataclass
-class RandomizationConfig:
+class RandomizationConfig(JsonFields):
     """Every knob of the randomized scene. Defaults give a usable dataset for a ~0.1-0.3 m object.
 
     Object geometry (`object_center_m`, `object_radius_m`: the model-frame centre and radius of a sphere
@@ -205,15 +222,9 @@ class RandomizationConfig:
             if not 0 <= getattr(self, name) <= 1:
                 raise bad(name, "must be a probability in [0, 1]")
 
-    def to_json(self) -> dict:
-        return json_ready(dataclasses.asdict(self))
-
     @classmethod
     def from_json(cls, d: dict) -> RandomizationConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"RandomizationConfig: unknown fields {sorted(unknown)}")
+        cls.check_fields(d)
         kw = {}
         for f in dataclasses.fields(cls):
             if f.name not in d:
@@ -280,8 +291,27 @@ class ExtraObjectParams:
     path: str | None = None
 
 
+class SceneParams(JsonFields):
+    """What the parameters of a frame (FrameParams, RobotFrameParams: dataclasses with R, t, prior_R, prior_t,
+    lights, background and extras) share: plain JSON both ways, and the poses as arrays."""
+
+    @classmethod
+    def from_json(cls, d: dict) -> Self:
+        d = dict(d)
+        d["lights"] = [LightParams(**x) for x in d["lights"]]
+        d["background"] = BackgroundParams(**d["background"])
+        d["extras"] = [ExtraObjectParams(**x) for x in d["extras"]]
+        return cls(**d)
+
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.R, dtype=np.float64), np.asarray(self.t, dtype=np.float64)
+
+    def prior_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.prior_R, dtype=np.float64), np.asarray(self.prior_t, dtype=np.float64)
+
+
 @dataclass
-class FrameParams:
+class FrameParams(SceneParams):
     seed: int
     index: int
     width: int
@@ -300,61 +330,12 @@ class FrameParams:
     prior_t: list[float]
     prior_error: dict  # axis, angle_deg, dt_m
 
-    def to_json(self) -> dict:
-        return json_ready(dataclasses.asdict(self))
-
-    @classmethod
-    def from_json(cls, d: dict) -> FrameParams:
-        d = dict(d)
-        d["lights"] = [LightParams(**x) for x in d["lights"]]
-        d["background"] = BackgroundParams(**d["background"])
-        d["extras"] = [ExtraObjectParams(**x) for x in d["extras"]]
-        return cls(**d)
-
     def K_array(self) -> np.ndarray:
         return np.asarray(self.K, dtype=np.float64)
-
-    def pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.asarray(self.R, dtype=np.float64), np.asarray(self.t, dtype=np.float64)
-
-    def prior_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.asarray(self.prior_R, dtype=np.float64), np.asarray(self.prior_t, dtype=np.float64)
-
-
-def json_ready(x):
-    """Plain JSON types: numpy scalars/arrays to Python floats/ints/lists, tuples to lists."""
-    if isinstance(x, dict):
-        return {str(k): json_ready(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [json_ready(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return json_ready(x.tolist())
-    if isinstance(x, np.bool_):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating):
-        return float(x)
-    return x
 
 
 # ---------------------------------------------------------------------------------------------------------
 # rotation helpers (plain functions over numpy arrays)
-
-
-def rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:

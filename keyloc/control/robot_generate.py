@@ -28,7 +28,6 @@ datasets project the keypoint xyz with it, which for link-frame keypoints would 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -41,8 +40,10 @@ from keyloc.control.groundtruth import extra_objects, frame_lights
 from keyloc.control.randomize import (
     BackgroundParams,
     ExtraObjectParams,
+    JsonFields,
     LightParams,
     RandomizationConfig,
+    SceneParams,
     _sample_background,
     _sample_extras,
     _sample_lights,
@@ -68,7 +69,7 @@ ROBOT_OBJ_ID = 1
 
 
 @dataclass
-class RobotGenerateConfig:
+class RobotGenerateConfig(JsonFields):
     """Every knob of a randomized robot frame (angles in degrees only where the name ends in _deg)."""
 
     width: int = 640
@@ -141,15 +142,9 @@ class RobotGenerateConfig:
 
         return KinematicErrorModel(self.sigma_q, math.radians(self.sigma_R_deg), self.sigma_t_m)
 
-    def to_json(self) -> dict:
-        return json_ready(dataclasses.asdict(self))
-
     @classmethod
     def from_json(cls, d: dict) -> RobotGenerateConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"RobotGenerateConfig: unknown fields {sorted(unknown)}")
+        cls.check_fields(d)
         kw = {}
         for k, v in d.items():
             if k == "working_poses":
@@ -161,7 +156,7 @@ class RobotGenerateConfig:
 
 
 @dataclass
-class RobotFrameParams:
+class RobotFrameParams(SceneParams):
     seed: int
     index: int
     width: int
@@ -181,23 +176,6 @@ class RobotFrameParams:
     prior_R: list[list[float]]
     prior_t: list[float]
     prior_error: dict  # dtheta_rad, dt_m, dq_rad
-
-    def to_json(self) -> dict:
-        return json_ready(dataclasses.asdict(self))
-
-    @classmethod
-    def from_json(cls, d: dict) -> RobotFrameParams:
-        d = dict(d)
-        d["lights"] = [LightParams(**x) for x in d["lights"]]
-        d["background"] = BackgroundParams(**d["background"])
-        d["extras"] = [ExtraObjectParams(**x) for x in d["extras"]]
-        return cls(**d)
-
-    def pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.asarray(self.R, np.float64), np.asarray(self.t, np.float64)
-
-    def prior_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.asarray(self.prior_R, np.float64), np.asarray(self.prior_t, np.float64)
 
 
 # ---------------------------------------------------------------------------------------------------------

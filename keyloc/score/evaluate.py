@@ -34,6 +34,7 @@ from keyloc.convert import confidence as conf
 from keyloc.convert.refine import nees as pose_nees
 from keyloc.formats.bop_csv import BopEstimate
 from keyloc.pixels import MM_PER_M
+from keyloc.plain_json import json_ready
 from keyloc.score import keypoint_error as ke
 from keyloc.score import pose_error as pe
 from keyloc.score.recall import BopScene, GtInstance, Model, average_recall
@@ -497,16 +498,4 @@ def scenes_from_records(records: list[TargetRecord], gt: dict[tuple[int, int], l
 
 def clean_json(o):
     """Plain JSON: numpy scalars and arrays to Python, NaN and inf to null (JSON has neither)."""
-    if isinstance(o, dict):
-        return {str(k): clean_json(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [clean_json(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return clean_json(o.tolist())
-    if isinstance(o, bool | np.bool_):
-        return bool(o)
-    if isinstance(o, int | np.integer):
-        return int(o)
-    if isinstance(o, float | np.floating):
-        return float(o) if math.isfinite(float(o)) else None
-    return o
+    return json_ready(o, finite=True)

@@ -189,16 +189,9 @@ def fit_calibration(
     return fit_from_errors(err, covs, obs_var, t)
 
 
-def calibrate_trainer(
-    trainer,
-    samples: Sequence,
-    t: int = 20,
-    methods: Sequence[str] | None = None,
-    seed: int = 0,
-    chunk: int = 1,
-    bf16: bool = False,
-) -> Calibration:
-    """Fit the calibration of a part-1 ``nn_server.trainer.Trainer`` on held-out ``Sample``s and store it.
+def calibrate_trainer(trainer, samples: Sequence, *args, **kwargs) -> Calibration:
+    """Fit the calibration of a part-1 ``nn_server.trainer.Trainer`` on held-out ``Sample``s and store it: the
+    other arguments are fit_calibration's (t=20, methods=None, seed=0, chunk=1, bf16=False).
 
     Each sample goes through trainer.prepare(train=False) (the inference crop/resize, never ground truth) and
     trainer.input_tensor; errors and covariances are compared in the network input frame, which gives the same
@@ -210,7 +203,7 @@ def calibrate_trainer(
         for s in samples:
             prep = trainer.prepare(s, train=False)
             frames.append((trainer.input_tensor([prep]), prep.uv, prep.visible))
-        cal = fit_calibration(trainer.model, frames, trainer.heatmap, t, methods, seed, chunk, bf16)
+        cal = fit_calibration(trainer.model, frames, trainer.heatmap, *args, **kwargs)
         trainer.calibration = cal.to_dict()
     return cal
 

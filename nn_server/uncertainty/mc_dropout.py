@@ -165,15 +165,19 @@ def mc_forward(
     chunk: int = 1,
     p: float | None = None,
     bf16: bool = False,
+    naive: bool = False,
 ) -> MCOutput:
     """Shared-trunk MC dropout: state = forward_prefix(x) once, then forward_suffix(state) for t passes.
 
     x: [B, C, H, W]; chunk: passes per suffix call; p: override the model's dropout rate (None keeps it);
-    bf16: autocast to bfloat16 (outputs are returned as float32).
+    bf16: autocast to bfloat16 (outputs are returned as float32); naive: the reference instead
+    (mc_forward_naive), the whole network for every pass, with the same generators.
     """
     holder: dict[str, object] = {}
 
     def body(n: int) -> object:
+        if naive:
+            return model(_repeat(x, n) if n > 1 else x)
         if "state" not in holder:
             # The prefix holds no dropout, so computing it inside the pass loop (under the same autocast and
             # inference mode) is the same as computing it before; doing it lazily keeps one code path.
@@ -183,21 +187,10 @@ def mc_forward(
     return _run_passes(model, x, t, seed, chunk, p, bf16, body)
 
 
-def mc_forward_naive(
-    model: nn.Module,
-    x: torch.Tensor,
-    t: int = 20,
-    seed: int = 0,
-    chunk: int = 1,
-    p: float | None = None,
-    bf16: bool = False,
-) -> MCOutput:
-    """Reference MC dropout: the whole network for every pass, with the same generators as mc_forward."""
-
-    def body(n: int) -> object:
-        return model(_repeat(x, n) if n > 1 else x)
-
-    return _run_passes(model, x, t, seed, chunk, p, bf16, body)
+def mc_forward_naive(model: nn.Module, x: torch.Tensor, *args, **kwargs) -> MCOutput:
+    """Reference MC dropout: mc_forward(model, x, t=20, seed=0, chunk=1, p=None, bf16=False) with the whole
+    network for every pass, with the same generators as mc_forward."""
+    return mc_forward(model, x, *args, naive=True, **kwargs)
 
 
 def deterministic_forward(model: nn.Module, x: torch.Tensor, bf16: bool = False) -> MCOutput:
