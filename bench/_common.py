@@ -69,8 +69,8 @@ def bench_pool_and_model(n_views: int, prefix: str, **views_kw):
     from clients.stream import object_geometry
     from keyloc.control.pool import PoolSpec, ViewRenderer, pool_manifest
     from keyloc.formats.pool import write_manifest
-    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
-    from nn_server.view_training import PoolViews
+    from nn_server.two_stage.model import ObjectGeometry, TwoStage, TwoStageConfig
+    from nn_server.two_stage.session import PoolViews
 
     lm, cfg, kp, ks = bench_object()
     folder = tempfile.mkdtemp(prefix=prefix)
@@ -138,7 +138,7 @@ def untrained_two_stage(overrides: dict | None = None):
     from clients.predictor import KeypointSet
     from keyloc.camera import Camera
     from keyloc.pixels import intrinsics
-    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
+    from nn_server.two_stage.model import ObjectGeometry, TwoStage, TwoStageConfig
 
     xyz = np.array([[x, y, z] for x in (-0.04, 0.04) for y in (-0.025, 0.025) for z in (-0.015, 0.015)])
     names = [f"kp{i:02d}" for i in range(len(xyz))]

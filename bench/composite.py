@@ -28,8 +28,8 @@ def main() -> None:
     one_thread()
     from keyloc.control.groundtruth import render_frame
     from keyloc.render.renderer import Renderer
-    from nn_server import composite as CP
-    from nn_server.two_stage import StageLoop
+    from nn_server.two_stage import composite as CP
+    from nn_server.two_stage.model import StageLoop
 
     n_views, n_crops, budget = (64, 64, 4.0) if quick else (256, 1000, 40.0)
     # no cache: every crop decodes its PNG

@@ -2,7 +2,7 @@
 the training thread, as on the NN service) against a bare PyTorch loop on the same network, optimiser and
 batches, in the same run (goal >= 0.95); and its GFLOP/s against a dense matmul peak at the same thread count.
 
-- keyloc: nn_server.two_stage.StageLoop over a pool on disk (composites made on the fly), the default CropNet,
+- keyloc: nn_server.two_stage.model.StageLoop over a pool on disk (composites made on the fly), the default CropNet,
   batch 16, 96x96 (the default crop), AdamW, one torch thread, fp32 channels_last (this CPU has no native bf16).
 - baseline: the same Trainer's model and optimiser in a plain loop over 8 pre-made batches (no data work, no
   schedule, no clipping): forward, loss, backward, step.
@@ -51,8 +51,8 @@ def main() -> None:
     one_thread()
     from torch.utils.flop_counter import FlopCounterMode
 
-    from nn_server import composite as CP
-    from nn_server.two_stage import StageLoop
+    from nn_server.two_stage import composite as CP
+    from nn_server.two_stage.model import StageLoop
 
     rounds, seconds, n_views = (1, 3.0, 64) if quick else (5, 30.0, 256)
     lm, cfg, kp, views, model = bench_pool_and_model(n_views, "keyloc_bench_train_")

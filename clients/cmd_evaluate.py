@@ -183,7 +183,7 @@ def check_confidence_target(model_path: str) -> None:
 
     torch.set_num_threads(1)
     from nn_server import checkpoint as C
-    from nn_server.two_stage import is_two_stage
+    from nn_server.two_stage.model import is_two_stage
 
     try:
         ck = C.load_checkpoint(model_path)

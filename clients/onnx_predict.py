@@ -2,7 +2,7 @@
 
 DIR is what `keyloc export` writes (nn_server/export.py; docs/formats.md "ONNX export"): localizer.onnx,
 keypoints_prefix.onnx, keypoints_head.onnx and keyloc_onnx.json (read and checked by keyloc/formats/onnx.py).
-The rules around the networks are the core package's numpy functions that nn_server/two_stage.py applies too,
+The rules around the networks are the core package's numpy functions that nn_server/two_stage/model.py applies too,
 so that no nn_server module (which imports torch) is needed:
 
 - the localiser's resize and warp (keyloc.affine.resize_affine, warp) and decode

@@ -1,6 +1,6 @@
 """`keyloc train --pool POOL --out model.pt --minutes M [--validation DIR] [--resume | --overwrite]`: the two-stage
 estimator trained in this process from a view pool (no service), both stages at once for the wall-clock budget
-(nn_server/view_training.py TwoStageSession, the same loop the NN service runs). With --validation (a keyloc
+(nn_server/two_stage/session.py TwoStageSession, the same loop the NN service runs). With --validation (a keyloc
 dataset of full renders, e.g. `keyloc generate ... --split test`), the decoder, the refine pass and the covariance
 calibration are chosen on it at the end (clients/two_stage_settings.py). --resume continues from --out: weights,
 optimisers, steps and the training time already used (the learning-rate schedule follows it).
@@ -155,7 +155,7 @@ def watch(
 def model_for_pool(pool_dir: Path, two_stage: dict, seed: int):
     from keyloc.formats.pool import PoolError, read_manifest
     from keyloc.keypoints import KeypointFileError, from_json
-    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
+    from nn_server.two_stage.model import ObjectGeometry, TwoStage, TwoStageConfig
 
     try:
         m = read_manifest(pool_dir)
@@ -179,8 +179,8 @@ def run_pool(args) -> int:
 
     from keyloc.formats.pool import PoolError
     from nn_server import checkpoint as C
-    from nn_server.two_stage import TwoStage
-    from nn_server.view_training import PoolViews, TwoStageSession
+    from nn_server.two_stage.model import TwoStage
+    from nn_server.two_stage.session import PoolViews, TwoStageSession
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -5,8 +5,8 @@ step from an image to a network input is a 2x3 affine A, uv_in = A @ [u, v, 1], 
 cv2.warpAffine, which samples dst(p) = src(A^-1 p) on the same pixel-centre grid; so the image content and the
 keypoints move together exactly.
 
-The rules here are the ones the torch training side (nn_server.augment, nn_server.composite,
-nn_server.two_stage) and the torch-free ONNX runtime (clients/onnx_predict.py) share; docs/formats.md
+The rules here are the ones the torch training side (nn_server.augment, nn_server.two_stage.composite,
+nn_server.two_stage.model) and the torch-free ONNX runtime (clients/onnx_predict.py) share; docs/formats.md
 "ONNX export" writes them out for other runtimes.
 """
 

@@ -4,7 +4,7 @@ Stride rule (OpenCV pixel centres). A heatmap of stride s has one cell per s x s
 cell (x, y) covers input pixels [s x, s x + s - 1], so its centre is at input pixel s x + (s - 1)/2. The
 localiser's stride is 4: cell (x, y) has its centre at input px (4 x + 1.5, 4 y + 1.5).
 
-The torch training side (nn_server.heatmaps, nn_server.two_stage, nn_server.nets.centernet,
+The torch training side (nn_server.heatmaps, nn_server.two_stage.model, nn_server.nets.centernet,
 nn_server.uncertainty) and the torch-free ONNX runtime (clients/onnx_predict.py) share these functions and
 constants; docs/formats.md "ONNX export" writes them out for other runtimes.
 """

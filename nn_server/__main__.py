@@ -7,6 +7,6 @@ from protocol.threads import configure_threads
 
 if __name__ == "__main__":
     configure_threads(use_torch=True)
-    from .service import DEFAULT_BIND, build_service
+    from nn_server.service import DEFAULT_BIND, build_service
 
     sys.exit(run_main("nn_server", DEFAULT_BIND, build_service))

@@ -27,8 +27,7 @@ import numpy as np
 
 from keyloc.keypoints import ModelKeypoints
 from keyloc.pixels import Vis, on_image
-
-from .trainer import Sample
+from nn_server.trainer import Sample
 
 if TYPE_CHECKING:
     from keyloc.formats.bop_reader import Dataset

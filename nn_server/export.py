@@ -1,4 +1,4 @@
-"""ONNX export of the two-stage estimator (nn_server/two_stage.py) for runtimes without torch.
+"""ONNX export of the two-stage estimator (nn_server/two_stage/model.py) for runtimes without torch.
 
 Three graphs and one manifest go into the export folder (docs/formats.md "ONNX export" is the reference):
 
@@ -33,8 +33,7 @@ from torch import nn
 
 from keyloc.decode import DECODERS, LOCALIZER_CELL_CENTRE, LOCALIZER_STRIDE
 from keyloc.formats.onnx import FILES, FORMAT, GRAPHS, MANIFEST, VERSION, sha256
-
-from .two_stage import TwoStage
+from nn_server.two_stage.model import TwoStage
 
 # The folder's names (FORMAT, VERSION, MANIFEST, FILES, GRAPHS) are keyloc/formats/onnx.py's, which the
 # torch-free reader (clients/onnx_predict.py) imports too.
@@ -103,7 +102,7 @@ def _fp32_cpu_eval(net: nn.Module) -> nn.Module:
 def _check_keypoint_net(net: nn.Module) -> None:
     """The head graph rewrites forward_suffix as head(features * mask); refuse a network where that is not
     literally its suffix (a different architecture, or priors the two-stage predict never sends)."""
-    from .nets.common import MCDropout
+    from nn_server.nets.common import MCDropout
 
     missing = [a for a in ("forward_prefix", "head", "dropout") if not hasattr(net, a)]
     if missing:

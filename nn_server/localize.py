@@ -29,10 +29,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .heatmaps import HeatmapSpec
-from .nets.common import register_model
-from .nets.hourglass import HourglassConfig, HourglassNet
-from .trainer import InputConfig, Sample, TrainConfig, Trainer
+from nn_server.heatmaps import HeatmapSpec
+from nn_server.nets.common import register_model
+from nn_server.nets.hourglass import HourglassConfig, HourglassNet
+from nn_server.trainer import InputConfig, Sample, TrainConfig, Trainer
 
 
 @dataclass(frozen=True)

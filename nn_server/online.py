@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .replay import ReplayRing
-from .trainer import Sample, Trainer
+from nn_server.replay import ReplayRing
+from nn_server.trainer import Sample, Trainer
 
 log = logging.getLogger("keyloc.nn.online")
 

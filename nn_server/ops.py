@@ -23,17 +23,24 @@ from pathlib import Path
 
 import numpy as np
 
+from nn_server import checkpoint as C
+from nn_server import heatmaps as hm
+from nn_server.nets.common import config_from_dict, config_to_dict
+from nn_server.online import OnlineTrainer, StreamConfig
+from nn_server.served import ServedModel, Streams, no_stream, stream_job
+from nn_server.trainer import (
+    InputConfig,
+    Sample,
+    TrainConfig,
+    Trainer,
+    plot_curve,
+    scale_offset,
+    write_history,
+)
+from nn_server.two_stage import ops as TS2
+from nn_server.two_stage.session import DEFAULT_LEASE
 from protocol import validate as V
 from protocol.errors import OpError
-
-from . import checkpoint as C
-from . import heatmaps as hm
-from . import ops_two_stage as TS2
-from .nets.common import config_from_dict, config_to_dict
-from .online import OnlineTrainer, StreamConfig
-from .served import ServedModel, Streams, no_stream, stream_job
-from .trainer import InputConfig, Sample, TrainConfig, Trainer, plot_curve, scale_offset, write_history
-from .view_training import DEFAULT_LEASE
 
 MAX_KEYPOINTS = 1024
 MC_DEFAULT_T = 20
@@ -174,7 +181,7 @@ def _target_uv(t: Trainer, s: Sample) -> list:
         size = t.heatmap.heatmap_size(*t.input_hw)
         maps = hm.render_gaussians(p.uv, p.valid, size, t.heatmap.stride, t.heatmap.sigma_px)
         uv_in, _ = hm.decode(maps, t.heatmap.stride, t.heatmap.decoder)
-    from .augment import apply_affine, invert
+    from nn_server.augment import apply_affine, invert
 
     uv = apply_affine(invert(p.A), uv_in)
     return [uv[j].tolist() if p.valid[j] else None for j in range(len(uv))]
@@ -430,7 +437,7 @@ def model_from_config(
 
 def model_from_checkpoint(path: str, args: dict, stream: dict | None, streams: Streams) -> ServedModel:
     """load with `path`: the checkpoint's model, a two-stage model or a single network."""
-    from .two_stage import TwoStage, is_two_stage
+    from nn_server.two_stage.model import TwoStage, is_two_stage
 
     try:
         ck = C.load_checkpoint(path)

@@ -18,10 +18,9 @@ import time
 from abc import ABC, abstractmethod
 from pathlib import Path
 
+from nn_server.two_stage.session import LeaseTable
 from protocol import validate as V
 from protocol.errors import OpError
-
-from .view_training import LeaseTable
 
 
 def no_stream() -> OpError:

@@ -29,11 +29,10 @@ import torch
 import torch.nn.functional as F
 
 from keyloc.pixels import Vis, on_image, strict_dataclass
-
-from . import augment as G
-from . import checkpoint as C
-from . import heatmaps as hm
-from .nets.common import build_model, config_from_dict, config_to_dict
+from nn_server import augment as G
+from nn_server import checkpoint as C
+from nn_server import heatmaps as hm
+from nn_server.nets.common import build_model, config_from_dict, config_to_dict
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -366,7 +365,7 @@ class Trainer:
     def loss(self, out: dict, batch: dict) -> torch.Tensor:
         kind = self.model.loss_kind
         if kind == "centernet":
-            from .nets.centernet import centernet_loss
+            from nn_server.nets.centernet import centernet_loss
 
             return centernet_loss(out, batch, self.model.config)
         uv, valid = batch["uv"], batch["valid"]

@@ -519,7 +519,7 @@ class NNClient(_Common):
         wait_busy_s: float = 0.0,
     ) -> Result:
         """Train for `minutes` from a pool or a stream; `{"started", "status"}`. threads: the threads the keypoint
-        stage takes once the localiser stops (nn_server/ops_two_stage.py)."""
+        stage takes once the localiser stops (nn_server/two_stage/ops.py)."""
         a = _args(
             source=source,
             pool=_fspath(pool),

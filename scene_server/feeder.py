@@ -1,7 +1,7 @@
 """The scene service feeds an NN service (the thesis's Unity -> Python direction): it asks the NN service for work
 (`lease`: which stream indices to render, and the job: mesh, keypoints, randomization, seed, kind), renders them
 and sends each with `train_frame`. Any number of scene services, on any hosts, can feed one NN service this way;
-the NN service's lease table (nn_server/view_training.py) makes sure that every index arrives once.
+the NN service's lease table (nn_server/two_stage/session.py) makes sure that every index arrives once.
 
 - kind "view": pool views (keyloc/control/pool.py), for the two-stage estimator, which composites them;
 - kind "frame": full randomized frames (keyloc/control/groundtruth.py), for the single full-image or crop

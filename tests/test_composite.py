@@ -1,4 +1,4 @@
-"""Compositing on the training side (nn_server/composite.py): a composite is the render it stands for, its labels
+"""Compositing on the training side (nn_server/two_stage/composite.py): a composite is the render it stands for, its labels
 follow the crop exactly, and occluders relabel what they cover."""
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def test_a_shifted_crop_at_scale_one_equals_a_render_with_the_crops_camera(views
     from keyloc.control.groundtruth import frame_lights
     from keyloc.control.randomize import sample_frame
     from keyloc.render.renderer import Renderer, SceneObject
-    from nn_server.composite import Backdrops, composite
+    from nn_server.two_stage.composite import Backdrops, composite
 
     lm, cfg, kp, vs = views
     rng = np.random.default_rng(0)
@@ -68,7 +68,7 @@ def test_a_shifted_crop_at_scale_one_equals_a_render_with_the_crops_camera(views
 
 
 def test_occluders_relabel_the_visible_keypoints_they_cover_and_nothing_else(views):
-    from nn_server.composite import Backdrops, CompositeConfig, composite, crop_affine_for_box
+    from nn_server.two_stage.composite import Backdrops, CompositeConfig, composite, crop_affine_for_box
 
     _, _, _, vs = views
     cfg = CompositeConfig(occluder_p=1.0, n_occluders=(2, 2), occluder_size=(0.3, 0.5), distractor_p=0.0)
@@ -95,7 +95,7 @@ def test_occluders_relabel_the_visible_keypoints_they_cover_and_nothing_else(vie
 
 
 def test_keypoints_that_leave_the_crop_get_code_zero(views):
-    from nn_server.composite import Backdrops, composite
+    from nn_server.two_stage.composite import Backdrops, composite
 
     _, _, _, vs = views
     v = vs[0]
@@ -109,7 +109,7 @@ def test_keypoints_that_leave_the_crop_get_code_zero(views):
 
 
 def test_a_background_folder_without_a_readable_image_is_one_clear_error(tmp_path):
-    from nn_server.composite import PhotoBank
+    from nn_server.two_stage.composite import PhotoBank
 
     (tmp_path / "notes.txt").write_text("no photos here")
     (tmp_path / "broken.png").write_bytes(b"not a png")
@@ -120,7 +120,7 @@ def test_a_background_folder_without_a_readable_image_is_one_clear_error(tmp_pat
 def test_photo_backgrounds_come_from_the_folder(tmp_path):
     import cv2
 
-    from nn_server.composite import Backdrops, PhotoBank
+    from nn_server.two_stage.composite import Backdrops, PhotoBank
 
     img = np.zeros((60, 80, 3), np.uint8)
     img[:, :, 2] = 200  # channel 2 of BGR on disk: red, RGB channel 0 once read

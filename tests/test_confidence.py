@@ -330,7 +330,7 @@ def test_the_predict_result_over_the_sockets_carries_the_stored_confidence(
     from keyloc.camera import Camera
     from keyloc.mesh import load_mesh
     from nn_server import checkpoint as CK
-    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
+    from nn_server.two_stage.model import ObjectGeometry, TwoStage, TwoStageConfig
     from tests._control_common import write_keypoints
 
     lm = load_mesh(default_object_path(), "m")

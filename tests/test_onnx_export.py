@@ -1,5 +1,5 @@
 """ONNX export (nn_server/export.py, `keyloc export`) and the torch-free runtime (clients/onnx_predict.py,
-`keyloc predict --runtime onnx`) of the two-stage estimator, held to the torch estimator (nn_server/two_stage.py).
+`keyloc predict --runtime onnx`) of the two-stage estimator, held to the torch estimator (nn_server/two_stage/model.py).
 
 The model is a tiny two-stage estimator fitted for FIT_STEPS steps per stage on the four renders it is tested on:
 enough for the localiser to find the object and for keypoints about 1 px off, so that pose agreement is tested on
@@ -56,7 +56,7 @@ def _fit(m, frames) -> None:
     the crops at the localiser's boxes: the crops the estimator then predicts on (median errors about 1 px, so
     RANSAC's inliers are clear-cut)."""
     from keyloc import affine as G
-    from nn_server.two_stage import _images_to_tensor
+    from nn_server.two_stage.model import _images_to_tensor
 
     small, centres, sizes = [], [], []
     for f in frames:
@@ -98,7 +98,7 @@ def fitted(tmp_path_factory):
     from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame
     from keyloc.mesh import load_mesh
     from keyloc.render.renderer import Renderer
-    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
+    from nn_server.two_stage.model import ObjectGeometry, TwoStage, TwoStageConfig
     from tests._control_common import write_keypoints
 
     torch.set_num_threads(1)
@@ -253,9 +253,9 @@ def test_the_numpy_rules_equal_their_torch_twins_and_both_runtimes_share_the_res
     from keyloc import decode as D
     from keyloc.affine import warp
     from keyloc.formats.onnx import to_nchw
-    from nn_server import two_stage
     from nn_server.heatmaps import soft_argmax
     from nn_server.nets.centernet import decode_centres
+    from nn_server.two_stage import model as two_stage
     from nn_server.uncertainty import calibration, covariance
 
     m, om = fitted.model, _onnx_model(fitted)

@@ -34,7 +34,7 @@ def duck(shared_data, tmp_path_factory):
 
 def _untrained(duck):
     from keyloc.keypoints import load_model_keypoints
-    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
+    from nn_server.two_stage.model import ObjectGeometry, TwoStage, TwoStageConfig
 
     _, _, kp_path, geo, tmp = duck
     ks = load_model_keypoints(kp_path)

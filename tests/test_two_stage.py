@@ -1,4 +1,4 @@
-"""The two-stage estimator (nn_server/two_stage.py): the crop rule maps back exactly, a checkpoint rebuilds both
+"""The two-stage estimator (nn_server/two_stage/model.py): the crop rule maps back exactly, a checkpoint rebuilds both
 stages, a frame without the object gets the documented "not found" reply over the socket, and a tiny model
 trained for a minute on pool views beats learning-free predictors on held-out renders."""
 
@@ -32,7 +32,7 @@ def obj(tmp_path_factory):
 
 
 def _model(obj, cfg=None):
-    from nn_server.two_stage import ObjectGeometry, TwoStage, TwoStageConfig
+    from nn_server.two_stage.model import ObjectGeometry, TwoStage, TwoStageConfig
 
     _, lm, _, kp_json, geo = obj
     names = [k["name"] for k in kp_json["keypoints"]]
@@ -44,7 +44,7 @@ def _model(obj, cfg=None):
 
 def test_the_crop_rule_maps_image_to_crop_and_back_exactly():
     from nn_server import augment as G
-    from nn_server.composite import crop_affine_for_box, crop_side
+    from nn_server.two_stage.composite import crop_affine_for_box, crop_side
 
     rng = np.random.default_rng(0)
     for _ in range(200):
@@ -66,7 +66,7 @@ def test_the_crop_rule_maps_image_to_crop_and_back_exactly():
 def test_a_checkpoint_rebuilds_both_stages_bit_for_bit(obj):
     import torch
 
-    from nn_server.two_stage import TwoStage
+    from nn_server.two_stage.model import TwoStage
 
     tmp = obj[0]
     m = _model(obj)
@@ -116,8 +116,8 @@ def trained(obj, tmp_path_factory):
     from keyloc.control.pool import ViewRenderer
     from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame
     from keyloc.render.renderer import Renderer
-    from nn_server import composite as CP
-    from nn_server.two_stage import StageLoop
+    from nn_server.two_stage import composite as CP
+    from nn_server.two_stage.model import StageLoop
 
     _, lm, _, kp_json, _ = obj
     xyz = np.array([k["xyz"] for k in kp_json["keypoints"]])
@@ -191,7 +191,7 @@ def test_keyloc_train_from_a_pool_writes_a_two_stage_checkpoint_and_resumes(obj,
     from keyloc.control.randomize import RandomizationConfig, for_mesh
     from keyloc.formats.pool import write_manifest
     from nn_server.checkpoint import load_checkpoint
-    from nn_server.two_stage import is_two_stage
+    from nn_server.two_stage.model import is_two_stage
     from tests.conftest import REPO
 
     _, lm, _, kp_json, _ = obj

@@ -1,5 +1,5 @@
 """The two-stage estimator's flow around its networks, shared by both runtimes: the torch one
-(nn_server/two_stage.TwoStage, served by nn_server/ops_two_stage.py) and the onnxruntime one
+(nn_server/two_stage.TwoStage, served by nn_server/two_stage/ops.py) and the onnxruntime one
 (clients/onnx_predict.OnnxTwoStage, OnnxPredictor).
 
 TwoStageFlow.predict: image -> the localiser's box (or the caller's) -> crop -> MC-dropout keypoints -> image

@@ -28,9 +28,8 @@ from torch import nn
 
 from keyloc.decode import LOCALIZER_CELL_CENTRE as CELL_CENTRE
 from keyloc.decode import LOCALIZER_STRIDE as STRIDE
-
-from .common import default_init, register_model
-from .cropnet import BasicBlock
+from nn_server.nets.common import default_init, register_model
+from nn_server.nets.cropnet import BasicBlock
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .common import KeylocNet, MCDropout, default_init, register_model
+from nn_server.nets.common import KeylocNet, MCDropout, default_init, register_model
 
 
 @dataclass(frozen=True)

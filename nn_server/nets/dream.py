@@ -14,7 +14,13 @@ from typing import ClassVar
 import torchvision
 from torch import nn
 
-from .common import MCDropout, UpsamplingConfig, UpsamplingHeatmapNet, register_model, widen_first_conv
+from nn_server.nets.common import (
+    MCDropout,
+    UpsamplingConfig,
+    UpsamplingHeatmapNet,
+    register_model,
+    widen_first_conv,
+)
 
 # vgg19_bn features: index 38 is the ReLU after conv4_4 (stride 8, 512 channels); 39 is the 4th max-pool.
 _VGG_CUT = 39

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .common import register_model
-from .hourglass import HourglassConfig, HourglassNet
+from nn_server.nets.common import register_model
+from nn_server.nets.hourglass import HourglassConfig, HourglassNet
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .common import HeatmapHead, KeylocNet, MCDropout, default_init, heatmap_outputs, register_model
+from nn_server.nets.common import (
+    HeatmapHead,
+    KeylocNet,
+    MCDropout,
+    default_init,
+    heatmap_outputs,
+    register_model,
+)
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .common import KeylocNet, MCDropout, image_hw, register_model, resnet_trunk
+from nn_server.nets.common import KeylocNet, MCDropout, image_hw, register_model, resnet_trunk
 
 ARCHS = ("resnet18", "resnet34", "resnet50")
 

@@ -16,7 +16,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
-from .common import MCDropout, UpsamplingConfig, UpsamplingHeatmapNet, register_model, resnet_trunk
+from nn_server.nets.common import (
+    MCDropout,
+    UpsamplingConfig,
+    UpsamplingHeatmapNet,
+    register_model,
+    resnet_trunk,
+)
 
 
 @dataclass(frozen=True)

@@ -11,9 +11,9 @@ Modules here import their siblings by name (from .covariance import ...), never 
 ...), so that this file's imports make no cycle.
 """
 
-from .calibration import Calibration, fit_calibration
-from .covariance import METHODS, to_image_frame
-from .hetero import hetero_loss
-from .predict import predict_keypoints
+from nn_server.uncertainty.calibration import Calibration, fit_calibration
+from nn_server.uncertainty.covariance import METHODS, to_image_frame
+from nn_server.uncertainty.hetero import hetero_loss
+from nn_server.uncertainty.predict import predict_keypoints
 
 __all__ = ["METHODS", "Calibration", "fit_calibration", "hetero_loss", "predict_keypoints", "to_image_frame"]

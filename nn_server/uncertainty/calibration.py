@@ -27,8 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from keyloc.decode import binned_scale  # noqa: F401  (the scale rule, kept importable here)
-
-from .covariance import METHODS
+from nn_server.uncertainty.covariance import METHODS
 
 TARGET_S = 1.0
 REPORT_S = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
@@ -169,7 +168,7 @@ def fit_calibration(
     visible keypoints count. methods: default all four, "heteroscedastic" only when the model has a logvar head.
     Each frame uses generator seed ``seed + frame index``.
     """
-    from .passes import heatmap_spec, raw_covariances, run_passes
+    from nn_server.uncertainty.passes import heatmap_spec, raw_covariances, run_passes
 
     spec = heatmap_spec(heatmap_cfg)
     arrays, gts, vis = [], [], []

@@ -19,10 +19,15 @@ from torch import nn
 
 from nn_server import heatmaps as hm
 from nn_server.nets.common import MCDropout
-
-from .calibration import REPORT_S, coverage, fit_calibration, ideal_coverage, mahalanobis_sq
-from .hetero import hetero_loss
-from .predict import raw_covariances, run_passes
+from nn_server.uncertainty.calibration import (
+    REPORT_S,
+    coverage,
+    fit_calibration,
+    ideal_coverage,
+    mahalanobis_sq,
+)
+from nn_server.uncertainty.hetero import hetero_loss
+from nn_server.uncertainty.predict import raw_covariances, run_passes
 
 SIZE, STRIDE, SIGMA_PX = 32, 2, 2.0
 

@@ -14,10 +14,9 @@ import torch
 from torch import nn
 
 from nn_server import heatmaps as hm
-
-from .covariance import METHODS, explicit, heteroscedastic, moments, moments_paper
-from .hetero import sample_at
-from .mc_dropout import deterministic_forward, mc_forward
+from nn_server.uncertainty.covariance import METHODS, explicit, heteroscedastic, moments, moments_paper
+from nn_server.uncertainty.hetero import sample_at
+from nn_server.uncertainty.mc_dropout import deterministic_forward, mc_forward
 
 DEFAULT_T = 20
 

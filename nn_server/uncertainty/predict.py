@@ -20,11 +20,10 @@ import torch
 from torch import nn
 
 from nn_server import heatmaps as hm
-
-from .calibration import Calibration
-from .covariance import DEFAULT_TAU, METHODS, PAPER_TAU, to_image_frame
-from .mc_dropout import mc_modules
-from .passes import DEFAULT_T, PassArrays, heatmap_spec, raw_covariances, run_passes  # noqa: F401  (re-exported)
+from nn_server.uncertainty.calibration import Calibration
+from nn_server.uncertainty.covariance import DEFAULT_TAU, METHODS, PAPER_TAU, to_image_frame
+from nn_server.uncertainty.mc_dropout import mc_modules
+from nn_server.uncertainty.passes import DEFAULT_T, PassArrays, heatmap_spec, raw_covariances, run_passes  # noqa: F401  (re-exported)
 
 DEFAULT_VISIBLE_THRESHOLD = 0.3
 

@@ -15,7 +15,7 @@ import argparse
 
 import numpy as np
 
-from . import covariance as C
+from nn_server.uncertainty import covariance as C
 
 TAUS = (0.01, 0.05, 0.1, 0.2)
 SIGMAS = (1.0, 1.5, 2.0, 3.0, 4.0)

@@ -32,8 +32,7 @@ import numpy as np
 
 from keyloc.affine import crop_affine_for_box, crop_side  # noqa: F401  (kept importable here)
 from keyloc.pixels import Vis, in_pixel_range, on_image
-
-from . import augment as G
+from nn_server import augment as G
 
 
 @dataclass(frozen=True)

@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import composite as CP
-from .two_stage import StageLoop, TwoStage
-from .two_stage_data import PoolViews  # noqa: F401  (re-exported: the pool source lives without torch)
+from nn_server.two_stage import composite as CP
+from nn_server.two_stage.data import PoolViews  # noqa: F401  (re-exported: the pool source lives without torch)
+from nn_server.two_stage.model import StageLoop, TwoStage
 
 DEFAULT_LEASE = 8
 LEASE_TIMEOUT_S = 10.0
@@ -270,7 +270,7 @@ class TwoStageSession:
             producer = to_batch = None
             if isinstance(source, PoolViews) and others is None:
                 # a pool on disk: compositing in a process of its own (two_stage_data module doc)
-                from .two_stage_data import ProducerProcess
+                from nn_server.two_stage.data import ProducerProcess
 
                 producer = ProducerProcess(
                     name, str(source.pool.root), model.config.to_dict(), tuple(trainer.train_cfg.target_vis),

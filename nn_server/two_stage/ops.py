@@ -1,4 +1,4 @@
-"""The NN service's two-stage estimator (nn_server/two_stage.py) as its served model: built by load from a
+"""The NN service's two-stage estimator (nn_server/two_stage/model.py) as its served model: built by load from a
 two-stage config or checkpoint; train_start / train_stop over a pool on disk or a stream of views from scene
 services (lease, train_frame with kind "view"); predict (localiser -> crop -> MC-dropout keypoints); save.
 Thin adapters; fields: PROTOCOL.md.
@@ -14,12 +14,11 @@ import numpy as np
 
 from keyloc.convert.two_stage import predict_reply
 from keyloc.decode import DECODERS
+from nn_server.served import ServedModel, Streams, no_stream, stream_job
+from nn_server.two_stage.model import ObjectGeometry, TwoStage, TwoStageConfig
+from nn_server.two_stage.session import PoolViews, RingViews, TwoStageSession
 from protocol import validate as V
 from protocol.errors import OpError
-
-from .served import ServedModel, Streams, no_stream, stream_job
-from .two_stage import ObjectGeometry, TwoStage, TwoStageConfig
-from .view_training import PoolViews, RingViews, TwoStageSession
 
 MAX_MINUTES = 7 * 24 * 60
 

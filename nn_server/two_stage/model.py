@@ -19,7 +19,7 @@ covariance of the mixture of the t softmaxes, times a calibrated scale. The nump
 softmax_mixture, binned_scale, the crop and its inverse) are the core package's (keyloc/decode.py,
 keyloc/affine.py), which the torch-free ONNX runtime (clients/onnx_predict.py) applies too.
 
-Training data are pool views (keyloc/formats/pool.py) composited by nn_server/composite.py: each
+Training data are pool views (keyloc/formats/pool.py) composited by nn_server/two_stage/composite.py: each
 draw gives a new background, new clutter and a new crop jitter.
 
 Checkpoint: one `keyloc.ckpt` v1 file, the keypoint stage's checkpoint (so every v1 reader still finds a
@@ -52,13 +52,12 @@ from keyloc.decode import (
     detection_to_image,
     softmax_mixture,
 )
-
-from . import augment as G
-from . import checkpoint as C
-from . import composite as CP
-from .heatmaps import HeatmapSpec
-from .trainer import InputConfig, TrainConfig, Trainer
-from .two_stage_data import (  # noqa: F401  (TwoStageConfig and the defaults are re-exported)
+from nn_server import augment as G
+from nn_server import checkpoint as C
+from nn_server.heatmaps import HeatmapSpec
+from nn_server.trainer import InputConfig, TrainConfig, Trainer
+from nn_server.two_stage import composite as CP
+from nn_server.two_stage.data import (  # noqa: F401  (TwoStageConfig and the defaults are re-exported)
     DEFAULT_KEYPOINT_TRAIN,
     DEFAULT_LOCALIZER_TRAIN,
     Sampler,
@@ -126,7 +125,7 @@ class TwoStage(TwoStageFlow):
         k = len(keypoint_names)
         if keypoints is None:
             mc = {**config.keypoint_model, "num_keypoints": k}
-            from .nets.common import build_model
+            from nn_server.nets.common import build_model
 
             stride = build_model(mc).stride
             keypoints = Trainer(
@@ -200,7 +199,7 @@ class TwoStage(TwoStageFlow):
 
     def localize(self, image: np.ndarray, top_k: int = 5) -> list[dict]:
         """Detections in the image, best first: {"score", "box" (x_min, y_min, x_max, y_max), "centre", "size"}."""
-        from .nets.centernet import decode_centres
+        from nn_server.nets.centernet import decode_centres
 
         h, w = image.shape[:2]
         A = self.localizer_affine((w, h))
@@ -218,7 +217,7 @@ class TwoStage(TwoStageFlow):
     ) -> dict:
         """MC-dropout keypoints of one crop: {"uv" [K, 2] crop px, "cov" [K, 2, 2] crop px^2 (uncalibrated),
         "score" [K], "logits" [t, K, h, w]}."""
-        from .uncertainty.mc_dropout import deterministic_forward, mc_forward
+        from nn_server.uncertainty.mc_dropout import deterministic_forward, mc_forward
 
         tr = self.kp
         x = _images_to_tensor(tr, crop[None])

@@ -1,5 +1,5 @@
 """The data side of the two-stage estimator, without torch: its configuration, the samples that train each stage
-(pool views composited into the stage's input by nn_server/composite.py), and a producer process that makes them.
+(pool views composited into the stage's input by nn_server/two_stage/composite.py), and a producer process that makes them.
 
 Why a process: the keypoint network trains faster with two torch threads once the localiser has finished
 (measured here: 169 against 257 ms per step at batch 16), but a compositing *thread* beside two OpenMP threads in
@@ -21,9 +21,8 @@ import numpy as np
 
 from keyloc.decode import DECODERS
 from keyloc.pixels import strict_dataclass
-
-from . import augment as G
-from . import composite as CP
+from nn_server import augment as G
+from nn_server.two_stage import composite as CP
 
 
 @dataclass(frozen=True)
