@@ -36,8 +36,13 @@ def add_seed(p: argparse.ArgumentParser) -> None:
 
 
 def add_units(p: argparse.ArgumentParser, help: str | None = None) -> None:
-    """--units auto|m|mm (default auto): the mesh file's units."""
-    p.add_argument("--units", choices=("auto", "m", "mm"), default="auto", help=help)
+    """--units auto|m|cm|mm (default auto): the mesh file's units. The choices are keyloc.mesh.UNITS (listed
+    here so that building a parser does not import trimesh; tests/test_units_cm.py checks they agree)."""
+    default_help = (
+        "the mesh file's units (default auto: glTF is m; an .obj whose header comment names a unit, e.g. "
+        "'# units: cm', is read in it; otherwise a diameter above 10 file units means mm, else m)"
+    )
+    p.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto", help=help or default_help)
 
 
 def add_force(p: argparse.ArgumentParser, help: str = FORCE_HELP) -> None:

@@ -1,6 +1,6 @@
 """`keyloc annotate`: the web annotation form. Click keypoints on rendered views of a mesh, save a keypoint set.
 
-    keyloc annotate --mesh M --out kp.json [--port 8765] [--host 127.0.0.1] [--scene EP] [--units auto|m|mm] [--force]
+    keyloc annotate --mesh M --out kp.json [--port 8765] [--host 127.0.0.1] [--scene EP] [--units auto|m|cm|mm] [--force]
                     [--no-browser]
 
 Without --scene, a scene server is started on loopback for the session and stopped at exit. Page paths (load,

@@ -1,7 +1,9 @@
 """`keyloc symmetry`: declare, check and detect the symmetries of a mesh (keyloc/generate/symmetry.py).
 
-    keyloc symmetry detect MESH [--units m|mm|auto] [--tolerance F] [--accept] [--out DECL.json] [--overwrite]
-    keyloc symmetry check  MESH DECL [--obj-id N] [--units m|mm|auto] [--tolerance F] [--accept] [--out DECL.json]
+    keyloc symmetry detect MESH [--units auto|m|cm|mm] [--force] [--tolerance F] [--accept] [--out DECL.json]
+                                [--overwrite]
+    keyloc symmetry check  MESH DECL [--obj-id N] [--units auto|m|cm|mm] [--force] [--tolerance F] [--accept]
+                                [--out DECL.json] [--overwrite]
 
 detect: finds the likely symmetries (continuous axes, n-fold turns about the mesh axes and the principal axes)
 and prints them on stderr, and the proposed declaration (a keyloc.symmetries sidecar) on stdout, so
@@ -15,7 +17,17 @@ itself. A transform that does not map the mesh onto itself stops with exit code 
 measured surface distance. With --accept a passing declaration is written as the mesh's sidecar (a BOP
 declaration becomes keyloc's own, in metres).
 
-Training reads the sidecar next to the mesh, or the keypoint file's `symmetries` field (docs/guide/generate.md).
+Both refuse a mesh whose diameter is outside 1 mm - 20 m for its --units (almost always: wrong units) with exit
+code 2 and one line, as seed, generate, pool and annotate do; --force accepts it.
+
+Where symmetries are read: training views (the render_pool op, so keyloc pool, keyloc train --pool and the
+demo, and the view feeder of keyloc stream) follow the sidecar next to the mesh (part.ply ->
+part.symmetries.json), read where the scene service loads the mesh; a `symmetries` declaration in a
+render_pool request replaces it. Nothing else is read for training: a keypoint-set file's `symmetries` field
+and a BOP models_info.json are inputs of `keyloc symmetry check` only (with --accept it writes them as the
+sidecar), and keyloc generate (full frames) reads no declaration. Scoring (keyloc evaluate, keyloc score)
+takes symmetries from the dataset's models_info.json.
+(docs/guide/generate.md, Symmetric objects)
 """
 
 from __future__ import annotations
@@ -35,7 +47,8 @@ def add_parser(subparsers) -> None:
     sub.required = True
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("mesh", help="mesh file (.obj .ply .glb .gltf .stl)")
-    common.add_argument("--units", choices=("auto", "m", "mm"), default="auto", help="mesh units")
+    cli.add_units(common)
+    cli.add_force(common)
     common.add_argument(
         "--tolerance",
         type=float,
@@ -55,13 +68,19 @@ def add_parser(subparsers) -> None:
 
 
 def _load(args):
-    from keyloc.mesh import MeshLoadError, load_mesh
+    """The mesh, or None after one error line: unreadable, or a size implausible for its --units (refused as
+    seed, generate, pool and annotate refuse it, unless --force; keyloc/mesh.py check_plausible_size)."""
+    from keyloc.mesh import MeshLoadError, check_plausible_size, load_mesh
 
     try:
-        return load_mesh(args.mesh, units=args.units)
+        lm = load_mesh(args.mesh, units=args.units)
+        check_plausible_size(lm, force=args.force)
     except MeshLoadError as e:
-        print(f"keyloc symmetry: error: {e}", file=sys.stderr)
+        print(f"keyloc symmetry {args.action}: error: {e}", file=sys.stderr)
         return None
+    for w in lm.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    return lm
 
 
 def _tolerance(args) -> float:
@@ -100,7 +119,8 @@ def run_detect(args) -> int:
     tol = _tolerance(args)
     det = detect_symmetries(lm.mesh, lm.diameter, tol)
     print(
-        f"mesh {lm.path}: diameter {lm.diameter:.6g} m; candidates (surface distance after the turn):",
+        f"mesh {lm.path} (read as {lm.units_chosen}): diameter {lm.diameter:.6g} m; candidates (surface distance "
+        "after the turn):",
         file=sys.stderr,
     )
     for line in det.lines():

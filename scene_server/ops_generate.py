@@ -81,10 +81,10 @@ class GenerateOps:
     # ----------------------------------------------------------------------------------------- ops
 
     def load_mesh(self, args: dict, buffers: dict) -> tuple[dict, dict]:
-        from keyloc.mesh import MeshLoadError, load_mesh
+        from keyloc.mesh import UNITS, MeshLoadError, load_mesh
 
         path = V.get_str(args, "path")
-        units = V.get_str(args, "units", "auto", choices=("auto", "m", "mm"))
+        units = V.get_str(args, "units", "auto", choices=UNITS)
         try:
             lm = load_mesh(path, units=units)
         except MeshLoadError as e:

@@ -16,9 +16,10 @@ Declaration (keyloc's own, metres): the two fields of a BOP models_info.json ent
 declared elements is listed, as bop_toolkit expects: it does not compose them; a product within 5 deg of a listed
 element counts as it, since BOP's fitted rotations are not exact turns), rotations are re-orthonormalised
 (BOP files store 6 digits) and mirror transforms (det -1) are refused: no pose reproduces a mirror image.
-`source` and `check` are informational. A declaration lives in a keypoint-set file's optional `symmetries` field
-(docs/formats.md) or in a sidecar `{"format": "keyloc.symmetries", "version": 1, "mesh": {"sha256", "scale_to_m"},
-...the fields above}`; a BOP models_info.json (mm) is read as one more input, converted to metres here.
+`source` and `check` are informational. A declaration file is a sidecar `{"format": "keyloc.symmetries",
+"version": 1, "mesh": {"sha256", "scale_to_m"}, ...the fields above}`; `load_declaration` also reads the same
+fields under a keypoint-set file's optional `symmetries` key (docs/formats.md) and a BOP models_info.json (mm,
+converted to metres here), as inputs of `keyloc symmetry check`.
 
 Check (`check_symmetries`): area-uniform surface samples (2,000, seed 0) are moved by each group element (and by
 each continuous axis at 5 angles) and their exact distance to the surface is measured (trimesh closest point). An
@@ -34,8 +35,10 @@ n-fold rotations (n = 12 .. 2, the largest that passes), screened on a k-d tree 
 exactly as above. Nothing is declared until a person accepts it (`keyloc symmetry detect MESH --accept`, or
 the question it asks on a terminal; clients/cmd_symmetry.py).
 
-Where a declaration is found (`find_declaration`): the keypoint-set file's `symmetries` field, else the sidecar
-next to the mesh (`sidecar_path`: part.ply -> part.symmetries.json).
+Where a declaration is read (WHERE_READ; `keyloc symmetry --help` and docs/guide/generate.md say the same, and
+tests/test_symmetry_guard.py checks it): training follows `find_declaration`, the sidecar next to the mesh
+(`sidecar_path`: part.ply -> part.symmetries.json), or a declaration in the render_pool request
+(scene_server/ops_control.py symmetries_arg); nothing else.
 
 Canonical labels (`canonical_pose`): the equivalent poses of (R, t) are {(R R_s, R t_s + t)} over the group; the
 canonical one has the rotation closest to a reference (the identity, i.e. the model frame aligned with the camera:
@@ -70,6 +73,19 @@ SAME_ROTATION_RAD = math.radians(1.0)  # candidate axes closer than this are one
 # element. BOP's rotations are fitted to scans: LM-O glue's half turn is 178.5 deg, its square a 3 deg turn, which
 # an exact closure would chain into 235 elements. Rotation groups up to C36 (10 deg apart) stay distinct.
 CLOSE_RAD = math.radians(5.0)
+
+
+# Where keyloc reads symmetries, said once: `keyloc symmetry --help` (clients/cmd_symmetry.py) and
+# docs/guide/generate.md carry this text word for word (tests/test_symmetry_guard.py).
+WHERE_READ = (
+    "Where symmetries are read: training views (the render_pool op, so keyloc pool, keyloc train --pool and "
+    "the demo, and the view feeder of keyloc stream) follow the sidecar next to the mesh (part.ply -> "
+    "part.symmetries.json), read where the scene service loads the mesh; a `symmetries` declaration in a "
+    "render_pool request replaces it. Nothing else is read for training: a keypoint-set file's `symmetries` "
+    "field and a BOP models_info.json are inputs of `keyloc symmetry check` only (with --accept it writes "
+    "them as the sidecar), and keyloc generate (full frames) reads no declaration. Scoring (keyloc evaluate, "
+    "keyloc score) takes symmetries from the dataset's models_info.json."
+)
 
 
 class SymmetryError(ValueError):
@@ -311,16 +327,9 @@ def sidecar_path(mesh_path: str | Path) -> Path:
     return p.with_name(p.stem + ".symmetries.json")
 
 
-def find_declaration(loaded, keypoints_path: str | Path | None = None) -> Symmetries | None:
-    """The declaration that applies to a mesh: the keypoint-set file's `symmetries` field if it has one, else the
-    sidecar next to the mesh (sidecar_path), else None. Empty declarations give None."""
-    if keypoints_path is not None:
-        try:
-            d = json.loads(Path(keypoints_path).read_text())
-        except (OSError, ValueError) as e:
-            raise SymmetryError(f"{keypoints_path}: cannot read JSON: {e}") from None
-        if isinstance(d, dict) and d.get("symmetries") is not None:
-            return as_symmetries(parse_declaration(d["symmetries"], where=f"{keypoints_path}: symmetries"))
+def find_declaration(loaded) -> Symmetries | None:
+    """The declaration training follows for a mesh (WHERE_READ): the sidecar next to it (sidecar_path), else
+    None. Empty declarations give None. (A keypoint-set file's `symmetries` field is not read here.)"""
     side = sidecar_path(loaded.path)
     if side.exists():
         return as_symmetries(load_declaration(side, loaded=loaded))
