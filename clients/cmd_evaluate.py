@@ -24,6 +24,7 @@ fraction flagged.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from dataclasses import dataclass
@@ -103,6 +104,20 @@ def add_parser(subparsers) -> None:
     p.add_argument("--scene", default=None, help="scene_server endpoint (default: start one on loopback)")
     p.add_argument("--nn", default=None, help="nn_server endpoint (default: start one on loopback)")
     p.set_defaults(func=run)
+
+
+def refuse_pool(root: Path) -> None:
+    """ValueError when --dataset is a view pool (keyloc/formats/pool.py): training input, not a dataset."""
+    from keyloc.formats.pool import POOL_FORMAT
+
+    try:
+        fmt = json.loads((root / "manifest.json").read_text()).get("format")
+    except (OSError, ValueError, AttributeError):
+        return  # no manifest, or one the dataset reader reports on
+    if fmt == POOL_FORMAT:
+        raise ValueError(
+            f"--dataset {root} is a view pool (keyloc pool), not a dataset: make one with keyloc generate"
+        )
 
 
 def _split(root: Path, split: str | None) -> str | None:
@@ -309,6 +324,7 @@ def prepare_inputs(args: argparse.Namespace) -> EvalInputs:
     specs = [PnPSpec.parse(s, px) for s in args.pnp] if args.pnp else None
     keypoints = load_keypoint_set(args.keypoints)
     root = Path(args.dataset)
+    refuse_pool(root)
     dataset = Dataset(root, _split(root, args.split))
     targets = load_targets(args.targets) if args.targets else None
     obj_id, targets = _select_targets(args, dataset, targets)

@@ -10,7 +10,6 @@ that holds no keyloc dataset, and a folder inside another dataset are refused. A
 
 from __future__ import annotations
 
-import json
 import sys
 
 from clients import args as cli
@@ -55,9 +54,6 @@ def run(args) -> int:
     except (GenerateError, ValueError, OSError) as e:
         print(f"keyloc generate: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    print(
-        json.dumps({k: summary[k] for k in ("out", "n_frames", "rendered", "resumed_from", "frames_per_s")})
-    )
     print(
         f"wrote {summary['n_frames']} frames to {summary['out']} "
         f"({summary['rendered']} rendered now at {summary['frames_per_s']:.2f} frames/s)"

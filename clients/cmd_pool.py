@@ -10,7 +10,6 @@ command is run again, and gives the same bytes as an unbroken one; a larger -n e
 
 from __future__ import annotations
 
-import json
 import queue
 import sys
 import threading
@@ -31,7 +30,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("-n", type=int, required=True, help="number of views")
     p.add_argument("--out", required=True, help="pool folder (created; resumed if it holds this pool)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--units", choices=("auto", "m", "mm"), default="auto", help="mesh units")
+    cli.add_units(p, "mesh units")
     p.add_argument("--config", default=None, help="JSON file with RandomizationConfig fields")
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
@@ -247,7 +246,6 @@ def run(args) -> int:
     except (PoolRenderError, GenerateError, ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"keyloc pool: error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps({k: summary[k] for k in ("out", "n_views", "rendered", "views_per_s")}))
     print(
         f"wrote a pool of {summary['n_views']} views to {summary['out']} "
         f"({summary['rendered']} rendered now at {summary['views_per_s']:.1f} views/s)"

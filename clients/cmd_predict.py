@@ -6,8 +6,13 @@ The image goes to the NN service (keypoints with covariances come back), the sce
 written to --out.
 
 Batch: --image may be a folder; every .png/.jpg/.jpeg in it is predicted, --out is then a folder of
-<stem>.json (and --overlay a folder of <stem>.png). A BOP scene folder (scene_camera.json and rgb/) works too:
-each image uses its own cam_K and --camera is not needed.
+<stem>.json (and --overlay a folder of <stem>.png), and a last line says "predict: N of M images with a pose,
+V valid". A BOP scene folder (scene_camera.json and rgb/) works too: each image uses its own cam_K and --camera
+is not needed.
+
+Checked before any service starts: the --model file (unless --nn names a running service), --mc (1-256), and
+each image's size against the camera's. A keypoint file that is not the set the model was trained on is refused
+naming the file and both sha256 hashes.
 
 --pnp takes "[ransac+]METHOD[+lm|+weighted]", METHOD one of epnp_iterative (default, DREAM: EPnP then
 ITERATIVE), iterative, epnp, sqpnp, p3p, ap3p, ippe, dls, upnp (dls and upnp run EPnP: OpenCV 5 removed them).
@@ -109,9 +114,9 @@ def load_mesh_for_overlay(keypoints):
     """(vertices m, faces) of the keypoint set's mesh, or None when the file is not there."""
     if keypoints.mesh_path is None or not Path(keypoints.mesh_path).exists():
         return None
-    from keyloc.mesh import load_mesh
+    from keyloc.mesh import load_mesh, units_of_scale
 
-    units = "mm" if abs(keypoints.scale_to_m - 0.001) < 1e-12 else "m"
+    units = units_of_scale(keypoints.scale_to_m) or "m"
     m = load_mesh(keypoints.mesh_path, units=units).mesh
     return m.vertices, m.faces
 
@@ -169,6 +174,73 @@ def _bop_cameras(scene: Path):
     return out
 
 
+MC_RANGE = (1, 256)  # the t the NN service (and the ONNX runtime) accept
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file as cv2.imread will decode it (EXIF orientation applied), read from its
+    header. ValueError when it is not a readable image."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            orientation = im.getexif().get(0x0112, 1)  # 5-8: rotated by 90 degrees, cv2.imread turns it
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
+        rgb, _ = read_image(path)  # a file PIL cannot open may still be one OpenCV reads
+        return rgb.shape[1], rgb.shape[0]
+    return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
+
+
+def check_inputs(args, images: list[Path], camera, bop_scene: bool) -> None:
+    """What predict can check before any service starts (ValueError with the one line to print): the --model
+    file, --mc, and every image's size against the camera's."""
+    model = Path(args.model)
+    if args.runtime == "onnx":
+        if not model.exists():  # (what is there, the export's reader checks)
+            raise ValueError(f"--model {model}: no such export folder (make one with keyloc export)")
+    elif args.nn is None and not model.is_file():  # (a running --nn service may see other files)
+        raise ValueError(f"--model {model}: no such checkpoint file")
+    if args.mc is not None and not MC_RANGE[0] <= args.mc <= MC_RANGE[1]:
+        raise ValueError(
+            f"--mc {args.mc}: the number of MC-dropout passes must lie in [{MC_RANGE[0]}, {MC_RANGE[1]}] "
+            "(1 = deterministic)"
+        )
+    if bop_scene:
+        return  # each image's camera is made from its own size
+    for img in images:
+        w, h = image_size(img)
+        if (w, h) != (camera.width, camera.height):
+            raise ValueError(
+                f"{img}: the image is {w}x{h} but the camera (--camera {args.camera}) is "
+                f"{camera.width}x{camera.height}: pass the camera these images were taken with"
+            )
+
+
+def keypoint_mismatch(args, keypoints, model_sha: str | None) -> str | None:
+    """The refusal line when the keypoint set is not the one the model was trained on (None when it is, or when
+    either hash is unknown)."""
+    if not keypoints.sha256 or not model_sha or keypoints.sha256 == model_sha:
+        return None
+    return (
+        f"--keypoints {args.keypoints} is keypoint set sha256 {keypoints.sha256}, but the model {args.model} "
+        f"was trained on keypoint set sha256 {model_sha}: pass the keypoint file the model was trained on"
+    )
+
+
+def _model_sha(predictor) -> str | None:
+    """The keypoint-set sha256 the loaded model was trained on (its load reply), or None."""
+    return ((getattr(predictor, "model_info", None) or {}).get("model") or {}).get("keypoints_sha256")
+
+
+def _sha_in(message: str) -> str | None:
+    """The first sha256 (64 hex digits) in a service's error message, or None."""
+    import re
+
+    m = re.search(r"\b[0-9a-f]{64}\b", message or "")
+    return m.group(0) if m else None
+
+
 def _is_robot_keypoint_set(path) -> bool:
     """A keypoint set whose points are attached to robot links ("frame": "link")."""
     try:
@@ -215,19 +287,22 @@ def _predictor(args, keypoints, config):
         yield predictor
 
 
-def run(args) -> int:
-    from clients.predictor import PnPSpec, PredictConfig, load_keypoint_set, load_prior
+class _Refused(Exception):
+    """An input predict refuses: the message is printed as one line after "keyloc predict: " (exit 1)."""
+
+
+def _read_inputs(args):
+    """(PnP spec, keypoint set or None for a robot, {image stem: camera} of a BOP scene or None, the camera,
+    the images) of the command line, checked before any service starts; _Refused names what is wrong."""
+    from clients.predictor import PnPSpec, load_keypoint_set
     from keyloc.camera import CameraFileError, load_camera
-    from protocol.client import RemoteError, ServiceTimeout
 
     image_path = Path(args.image)
     if not image_path.exists():
-        print(f"keyloc predict: {image_path}: no such file or folder", file=sys.stderr)
-        return 1
+        raise _Refused(f"{image_path}: no such file or folder")
     bop_scene = image_path.is_dir() and (image_path / "scene_camera.json").exists()
-    robot = None
+    cameras = keypoints = spec = None
     try:
-        spec = None
         if args.pnp is not None or args.ransac_px is not None:
             spec = PnPSpec.parse(
                 args.pnp or "epnp_iterative", args.ransac_px if args.ransac_px is not None else 8.0
@@ -242,80 +317,115 @@ def run(args) -> int:
         else:
             camera = load_camera(args.camera)
     except (ValueError, CameraFileError, KeyError) as e:
-        print(f"keyloc predict: {e}", file=sys.stderr)
-        return 1
+        raise _Refused(str(e)) from None
     images = _images(image_path)
     if bop_scene:
         images = [p for p in images if p.stem in cameras]
-    batch = image_path.is_dir()
     if not images or camera is None:
-        print(f"keyloc predict: {image_path}: no images", file=sys.stderr)
-        return 1
-    out = Path(args.out)
-    prior_uv = prior_valid = None
+        raise _Refused(f"{image_path}: no images")
+    try:
+        check_inputs(args, images, camera, bop_scene)
+    except ValueError as e:
+        raise _Refused(str(e)) from None
+    return spec, keypoints, cameras, camera, images
+
+
+def _priors(args, keypoints, camera):
+    """(keypoint set, robot inputs or None, prior_uv, prior_valid). A robot: the joint angles (--prior
+    joints.json) put the link keypoints in the base frame, so PnP gives T_cam_base (DREAM); with T_cam_base
+    known too, FK also gives the prior heatmaps (PK-ROKED)."""
+    from clients.predictor import KeypointSet, load_prior
+
     if _is_robot_keypoint_set(args.keypoints):
-        # A robot: the joint angles (--prior joints.json) put the link keypoints in the base frame, so PnP gives
-        # T_cam_base (DREAM); with T_cam_base known too, FK also gives the prior heatmaps (PK-ROKED).
-        from clients.predictor import KeypointSet
         from keyloc.convert.robot import robot_inputs
 
         if not args.prior:
-            print(
-                "keyloc predict: a robot keypoint set needs --prior joints.json: the joint angles give the "
-                "keypoints' base-frame positions for PnP",
-                file=sys.stderr,
+            raise _Refused(
+                "a robot keypoint set needs --prior joints.json: the joint angles give the keypoints' "
+                "base-frame positions for PnP"
             )
-            return 1
         try:
             robot = robot_inputs(args.prior, args.keypoints, camera.K, args.camera)
         except (ValueError, KeyError, OSError) as e:
-            print(f"keyloc predict: prior: {e}", file=sys.stderr)
-            return 1
+            raise _Refused(f"prior: {e}") from None
         keypoints = KeypointSet(robot.names, robot.xyz_base, robot.sha256, None, 1.0, Path(args.keypoints))
-        prior_uv, prior_valid = robot.prior_uv, robot.prior_valid
-    elif args.prior:
+        return keypoints, robot, robot.prior_uv, robot.prior_valid
+    if args.prior:
         try:
-            prior_uv, prior_valid = load_prior(args.prior, keypoints, camera.K)
+            return keypoints, None, *load_prior(args.prior, keypoints, camera.K)
         except (ValueError, KeyError, json.JSONDecodeError) as e:
-            print(f"keyloc predict: prior: {e}", file=sys.stderr)
-            return 1
+            raise _Refused(f"prior: {e}") from None
+    return keypoints, None, None, None
+
+
+def _write_result(args, img_path: Path, image, result: dict, camera, mesh, batch: bool) -> list[str]:
+    """The result JSON (and overlay) of one image; the paths written."""
+    out = Path(args.out)
+    res_path = out / f"{img_path.stem}.json" if batch else out
+    res_path.parent.mkdir(parents=True, exist_ok=True)
+    res_path.write_text(json.dumps(result, indent=1))
+    written = [str(res_path)]
+    if args.overlay:
+        ov = Path(args.overlay) / f"{img_path.stem}.png" if batch else Path(args.overlay)
+        write_overlay(ov, image, result, camera, mesh, args.sigma)
+        written.append(str(ov))
+    if args.json:
+        print(json.dumps(result))
+    return written
+
+
+def run(args) -> int:
+    from clients.predictor import PredictConfig
+    from protocol.client import RemoteError, ServiceTimeout
+
+    try:
+        spec, keypoints, cameras, camera, images = _read_inputs(args)
+        keypoints, robot, prior_uv, prior_valid = _priors(args, keypoints, camera)
+    except _Refused as e:
+        print(f"keyloc predict: {e}", file=sys.stderr)
+        return 1
+    batch = Path(args.image).is_dir()
     config = PredictConfig(
-        pnp=spec,
-        mc=args.mc,
-        min_score=args.min_score,
-        cov_method=args.cov_method,
-        encoding=args.image_encoding,
-        refine=args.refine,
-    )
+        pnp=spec, mc=args.mc, min_score=args.min_score, cov_method=args.cov_method,
+        encoding=args.image_encoding, refine=args.refine,
+    )  # fmt: skip
     mesh = load_mesh_for_overlay(keypoints) if args.overlay and robot is None else None
-    status = 0
+    status, n_pose, n_valid, model_sha = 0, 0, 0, None
     written: list[str] = []
     try:
         with _predictor(args, keypoints, config) as predictor:
+            model_sha = _model_sha(predictor)
+            refusal = keypoint_mismatch(args, keypoints, model_sha)
+            if refusal:
+                print(f"keyloc predict: {refusal}", file=sys.stderr)
+                return 1
             for img_path in images:
-                if bop_scene:
+                if cameras is not None:
                     camera = cameras[img_path.stem]
                 image, decode_ms = read_image(img_path)
                 result = predictor.predict(image, camera, prior_uv, prior_valid, decode_ms=decode_ms)
                 result["image"] = str(img_path)
                 if robot is not None:
                     _add_robot_fields(result, robot)
-                res_path = out / f"{img_path.stem}.json" if batch else out
-                res_path.parent.mkdir(parents=True, exist_ok=True)
-                res_path.write_text(json.dumps(result, indent=1))
-                written.append(str(res_path))
-                if args.overlay:
-                    ov = Path(args.overlay) / f"{img_path.stem}.png" if batch else Path(args.overlay)
-                    write_overlay(ov, image, result, camera, mesh, args.sigma)
-                    written.append(str(ov))
+                written += _write_result(args, img_path, image, result, camera, mesh, batch)
                 if not result["pose"].get("success"):
                     status = 2
-                if args.json:
-                    print(json.dumps(result))
-    except (RemoteError, ServiceTimeout, ValueError, RuntimeError) as e:
+                else:
+                    n_pose += 1
+                    n_valid += bool((result.get("confidence") or {}).get("valid"))
+    except RemoteError as e:
+        # the NN service refuses a keypoint set that is not the model's (field keypoints_sha256)
+        refusal = None
+        if e.field == "keypoints_sha256":
+            refusal = keypoint_mismatch(args, keypoints, model_sha or _sha_in(e.message))
+        print(f"keyloc predict: {refusal or e}", file=sys.stderr)
+        return 1
+    except (ServiceTimeout, ValueError, RuntimeError) as e:
         print(f"keyloc predict: {e}", file=sys.stderr)
         return 1
     stream = sys.stderr if args.json else sys.stdout
     for w in written:
         print(f"wrote {w}", file=stream)
+    if batch:
+        print(f"predict: {n_pose} of {len(images)} images with a pose, {n_valid} valid", file=stream)
     return status

@@ -341,7 +341,9 @@ class Predictor:
             "image_size": [camera.width, camera.height],
             "keypoints_sha256": self.keypoints.sha256,
             "model": self.model_path,
-            "mc": self.config.mc,
+            # the MC-dropout passes t used: --mc, else the t the NN service applied (its default, 20; 1 for a
+            # model without heatmaps), as its reply's covariance reports it
+            "mc": self.config.mc if self.config.mc is not None else (nn.get("covariance") or {}).get("t"),
             "min_score": self.config.min_score,
         }
         if not est["found"]:

@@ -147,13 +147,23 @@ def undistort_image(image: np.ndarray, camera: Camera) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------- readers
 
 
+KEYLOC_CAMERA_FIELDS = ("K", "width", "height")  # and "dist", optional
+BOP_CAMERA_FIELDS = ("fx", "fy", "cx", "cy", "width", "height")
+
+
+def _lacks(kind: str, d: dict, fields: tuple[str, ...]) -> None:
+    """CameraFileError naming the fields of `fields` that `d` lacks (none: nothing raised)."""
+    missing = [f for f in fields if f not in d]
+    if missing:
+        names = ", ".join(repr(f) for f in missing)
+        raise CameraFileError(f"{kind} lacks field{'s' if len(missing) > 1 else ''} {names}")
+
+
 def camera_from_keyloc_json(d: dict) -> Camera:
-    try:
-        return Camera(
-            K=np.asarray(d["K"], np.float64), width=d["width"], height=d["height"], dist=d.get("dist") or []
-        )
-    except KeyError as e:
-        raise CameraFileError(f"keyloc camera JSON lacks {e.args[0]!r}") from None
+    _lacks("keyloc camera JSON", d, KEYLOC_CAMERA_FIELDS)
+    return Camera(
+        K=np.asarray(d["K"], np.float64), width=d["width"], height=d["height"], dist=d.get("dist") or []
+    )
 
 
 def camera_from_bop_entry(entry: dict, width: int | None, height: int | None) -> Camera:
@@ -213,30 +223,45 @@ def load_camera(
     path = Path(path)
     if not path.is_file():
         raise CameraFileError(f"{path}: no such file")
+    try:
+        return _read_camera(path, entry, width, height)
+    except CameraFileError as e:  # every message names the file
+        msg = str(e)
+        raise CameraFileError(msg if msg.startswith(f"{path}:") else f"{path}: {msg}") from None
+    except KeyError as e:
+        raise CameraFileError(f"{path}: lacks field {e.args[0]!r}") from None
+    except (TypeError, ValueError, AttributeError) as e:
+        raise CameraFileError(f"{path}: cannot read camera: {type(e).__name__}: {e}") from None
+
+
+def _read_camera(path: Path, entry: str | int | None, width: int | None, height: int | None) -> Camera:
     text = path.read_text(errors="replace")
     head = text.lstrip()[:64]
-    try:
-        if path.suffix.lower() == ".xml" or head.startswith("%YAML") or head.startswith("<?xml"):
-            return camera_from_opencv_filestorage(path)
-        if path.suffix.lower() == ".json" or head.startswith("{"):
-            d = json.loads(text)
-            if "K" in d:
-                return camera_from_keyloc_json(d)
-            if "cam_K" in d:
-                return camera_from_bop_entry(d, width, height)
-            if {"fx", "fy", "cx", "cy", "width", "height"} <= set(d):
-                K = intrinsics(d["fx"], d["fy"], d["cx"], d["cy"])
-                return Camera(K=K, width=d["width"], height=d["height"])
-            if d and all(isinstance(v, dict) and "cam_K" in v for v in d.values()):
-                key = str(entry) if entry is not None else next(iter(d))
-                if key not in d:
-                    raise CameraFileError(f"{path}: no entry {key!r} in scene_camera.json")
-                return camera_from_bop_entry(d[key], width, height)
-            raise CameraFileError(f"{path}: JSON is not a keyloc, BOP camera or BOP scene_camera file")
-        import yaml
+    if path.suffix.lower() == ".xml" or head.startswith("%YAML") or head.startswith("<?xml"):
+        return camera_from_opencv_filestorage(path)
+    if path.suffix.lower() == ".json" or head.startswith("{"):
+        d = json.loads(text)
+        if not isinstance(d, dict):
+            raise CameraFileError("JSON is not a keyloc, BOP camera or BOP scene_camera file (not an object)")
+        if "K" in d:
+            return camera_from_keyloc_json(d)
+        if "cam_K" in d:
+            return camera_from_bop_entry(d, width, height)
+        if {"fx", "fy", "cx", "cy"} & set(d):
+            _lacks("BOP camera JSON", d, BOP_CAMERA_FIELDS)
+            K = intrinsics(d["fx"], d["fy"], d["cx"], d["cy"])
+            return Camera(K=K, width=d["width"], height=d["height"])
+        if d and all(isinstance(v, dict) and "cam_K" in v for v in d.values()):
+            key = str(entry) if entry is not None else next(iter(d))
+            if key not in d:
+                raise CameraFileError(f"no entry {key!r} in scene_camera.json")
+            return camera_from_bop_entry(d[key], width, height)
+        if {"width", "height", "dist"} & set(d):  # a keyloc camera without its intrinsics
+            _lacks("keyloc camera JSON", d, KEYLOC_CAMERA_FIELDS)
+        raise CameraFileError(
+            "JSON is not a keyloc, BOP camera or BOP scene_camera file (a keyloc camera has fields "
+            "'K', 'width', 'height')"
+        )
+    import yaml
 
-        return camera_from_ros_yaml(yaml.safe_load(text))
-    except CameraFileError:
-        raise
-    except (KeyError, TypeError, ValueError, AttributeError) as e:
-        raise CameraFileError(f"{path}: cannot read camera: {type(e).__name__}: {e}") from None
+    return camera_from_ros_yaml(yaml.safe_load(text))

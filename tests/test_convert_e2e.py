@@ -117,6 +117,7 @@ def test_predict_json_writes_the_contract_result_and_an_overlay(tiny, scene_serv
     assert np.asarray(pose["R"]).shape == (3, 3) and len(pose["t"]) == 3
     assert np.asarray(pose["cov6"]).shape == (6, 6) and isinstance(pose["reproj_err_px"], float)
     assert set(result["timing_ms"]) >= {"decode", "nn", "pnp", "total"}
+    assert result["mc"] == 20  # no --mc: the NN service's default t, as it reports it
     assert result["timing_ms"]["total"] >= result["timing_ms"]["nn"] + result["timing_ms"]["pnp"]
     # the pose is the PnP of the returned keypoints: solve them here and compare
     uv = np.array([k["uv"] for k in result["keypoints"]])
