@@ -101,6 +101,19 @@ class _CVCamera(pyrender.camera.Camera):
         return projection_matrix(self.K, width, height, self.znear, self.zfar)
 
 
+class _OrderedNode(pyrender.Node):
+    """A node whose hash is its place among the frame's lights. pyrender keeps nodes in sets and its shader sums
+    the lights in set order; with the default id-based hash that order followed memory addresses, so rare pixels
+    rounded differently between runs (seen on the LM-O duck: one grey level on one or two pixels of a pool)."""
+
+    def __init__(self, order: int, **kw) -> None:
+        super().__init__(**kw)
+        self._order = order
+
+    def __hash__(self) -> int:
+        return self._order
+
+
 class _Scene(pyrender.Scene):
     """A per-frame scene whose `meshes` also names the renderer's cached meshes, so that pyrender's context
     update never deletes (and later re-uploads) a cached mesh that is absent from this frame."""
@@ -287,7 +300,7 @@ class Renderer:
             node = pyrender.Node(mesh=pm, matrix=_pose4(o.R, o.t))
             scene.add_node(node)
             nodes.append(node)
-        for li in lights or []:
+        for k, li in enumerate(lights or []):
             color = np.asarray(li.color, np.float64)
             if li.kind == "directional":
                 light = pyrender.DirectionalLight(color=color, intensity=li.intensity)
@@ -305,7 +318,7 @@ class Renderer:
                 pose = _look_along(li.direction, li.position)
             else:
                 raise ValueError(f"light kind must be directional, point or spot, got {li.kind!r}")
-            scene.add(light, pose=pose)
+            scene.add_node(_OrderedNode(k, light=light, matrix=pose))
         return scene, nodes
 
     def _pass(self, scene, flags: int, samples: int, seg_node_map=None):
