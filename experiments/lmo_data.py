@@ -1,7 +1,7 @@
 """Data of the LM-O experiments: keypoint sets, the render cache (train / held-out / calibration renders) and the
 real LM-O targets, all for one object.
 
-Renders (scene_server.control: randomize.sample_frame + groundtruth.render_frame, in this process) use LM-O's
+Renders (keyloc.control: randomize.sample_frame + groundtruth.render_frame, in this process) use LM-O's
 camera, upright views (LM-O's objects stand on a table: the camera is 5-85 deg above the model's x-y plane,
 like the test poses' 8-88 deg), distances 0.5-1.25 m (the test set's 0.54-1.24 m), real background photos
 (shared/data/backgrounds, picked folder first) mixed with procedural ones, the *other* LM-O models as
