@@ -269,12 +269,16 @@ class Predictor:
         prior_uv: np.ndarray | None = None, prior_valid: np.ndarray | None = None,
     ) -> dict:  # fmt: skip
         """Keypoints and pose of one (undistorted) image as arrays (estimate.estimate's dict), for evaluation."""
-        spec = spec or self.config.pnp
+        return self._estimate(self.keypoint_prediction(image, prior_uv, prior_valid), K, image_size, spec)
+
+    def _estimate(self, keypoints, K: np.ndarray, image_size: tuple[int, int], spec: PnPSpec | None = None):
+        """estimate.estimate with these keypoints(box), the scene service's solve_pnp and this config."""
+        K = np.asarray(K, np.float64)
         return E.estimate(
-            self.keypoint_prediction(image, prior_uv, prior_valid),
+            keypoints,
             lambda uv, cov, used, s: self.solve(uv, cov, K, used, s),
             self.keypoints.xyz,
-            np.asarray(K, np.float64),
+            K,
             image_size,
             self.estimate_config(spec),
         )
@@ -307,14 +311,7 @@ class Predictor:
             finally:
                 nn_s[0] += time.perf_counter() - t
 
-        est = E.estimate(
-            timed,
-            lambda uv, cov, used, s: self.solve(uv, cov, camera.K, used, s),
-            self.keypoints.xyz,
-            camera.K,
-            (camera.width, camera.height),
-            self.estimate_config(),
-        )
+        est = self._estimate(timed, camera.K, (camera.width, camera.height))
         t3 = time.perf_counter()
         t2 = t1 + nn_s[0]
         nn = est["nn"]

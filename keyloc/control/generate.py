@@ -31,7 +31,7 @@ import numpy as np
 
 from keyloc.control.randomize import RandomizationConfig, for_mesh, sample_frame
 from keyloc.formats.bop_writer import DEPTH_SCALE, FRAMES_PER_SCENE, DatasetWriter, scene_and_image
-from keyloc.render.gl import THREAD_VARS, default_platform
+from keyloc.render.gl import one_thread_env
 
 if TYPE_CHECKING:
     from keyloc.mesh import LoadedMesh
@@ -47,12 +47,7 @@ def set_thread_env(overwrite: bool = False) -> None:
     """Thread counts for a renderer process (one per library, keyloc.render.gl.THREAD_VARS: spinning worker
     threads of llvmpipe, OpenMP and BLAS slow co-located processes down) and the GL platform default; call
     before OpenGL/OpenCV are imported."""
-    for var in THREAD_VARS:
-        if overwrite:
-            os.environ[var] = "1"
-        else:
-            os.environ.setdefault(var, "1")
-    default_platform()
+    one_thread_env(overwrite=overwrite, keyloc_threads=False)
 
 
 def keyloc_version() -> str:

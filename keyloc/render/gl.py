@@ -94,12 +94,14 @@ def default_platform(env: MutableMapping[str, str] | None = None) -> None:
     (os.environ if env is None else env).setdefault("PYOPENGL_PLATFORM", "egl")
 
 
-def one_thread_env(env: MutableMapping[str, str] | None = None, overwrite: bool = False) -> None:
-    """KEYLOC_THREADS=1, one thread for every library of THREAD_VARS and the GL platform default in env
-    (os.environ when None), each kept where already set unless overwrite. Call before OpenGL, OpenCV or torch
-    are imported."""
+def one_thread_env(
+    env: MutableMapping[str, str] | None = None, overwrite: bool = False, keyloc_threads: bool = True
+) -> None:
+    """KEYLOC_THREADS=1 (unless keyloc_threads is False), one thread for every library of THREAD_VARS and the GL
+    platform default in env (os.environ when None), each kept where already set unless overwrite. Call before
+    OpenGL, OpenCV or torch are imported."""
     env = os.environ if env is None else env
-    for var in ("KEYLOC_THREADS", *THREAD_VARS):
+    for var in (("KEYLOC_THREADS",) if keyloc_threads else ()) + THREAD_VARS:
         if overwrite:
             env[var] = "1"
         else:
