@@ -305,11 +305,14 @@ class SingleNetwork(ServedModel):
 
     def save(self, path: Path, args: dict) -> dict:
         online = self.online
+        # the step is the one inside the file: training goes on while it is written, so the counter read
+        # afterwards can be ahead of the checkpoint
+        ckpt = online.trainer.checkpoint()
         try:
-            written = online.trainer.save(path)
+            written = C.save_checkpoint(path, ckpt)
         except OSError as e:
             raise _bad("path", f"cannot write {path}: {e}") from None
-        res = {"path": str(written), "step": online.trainer.step_count, "bytes": written.stat().st_size}
+        res = {"path": str(written), "step": int(ckpt["step"]), "bytes": written.stat().st_size}
         if V.get_bool(args, "curve", False) and online.history:
             csv_path = write_history(path.with_suffix(".csv"), online.history)
             res["csv"] = str(csv_path)

@@ -103,6 +103,22 @@ def test_stream_train_predict_save_load(nn, tmp_path):
         np.testing.assert_allclose(bufs2["heatmaps"], np.clip(want["heatmaps"], 0, None), atol=1e-5)
 
 
+def test_a_save_during_training_replies_the_step_inside_the_file(nn, tmp_path):
+    nn.call("load", {"config": CONFIG})
+    for i, s in enumerate(synth_frames(8, seed=5)):
+        nn.call(
+            "train_frame", {"frame_id": i, "uv": s.uv.tolist(), "vis": s.vis.tolist()}, {"image": s.image}
+        )
+    deadline = time.monotonic() + 60
+    while nn.call("train_status")[0]["step"] < 2:
+        assert time.monotonic() < deadline, "training thread made no progress"
+        time.sleep(0.1)
+    # training steps go on between the checkpoint and the reply; each reply must still name the file's step
+    for i in range(10):
+        sv, _ = nn.call("save", {"path": str(tmp_path / f"m{i}.ckpt")})
+        assert Trainer.from_checkpoint(sv["path"]).step_count == sv["step"]
+
+
 BAD_PREDICT = [
     ({}, {"image": np.zeros((64, 64, 4), np.uint8)}, "image"),
     ({}, {"image": np.zeros((4, 4, 3), np.uint8)}, "image"),

@@ -302,10 +302,14 @@ class TwoStageModel(ServedModel):
     def save(self, path: Path, args: dict) -> dict:
         m = self.model
         try:
-            written = self.session.save(path) if self.session is not None else m.save(path)
+            # the step is read under the locks the file is written under (they are re-entrant): training
+            # goes on meanwhile, and the reply names the step inside the file
+            with m.kp.lock, m.loc.lock:
+                written = self.session.save(path) if self.session is not None else m.save(path)
+                step = m.kp.step_count
         except OSError as e:
             raise _bad("path", f"cannot write {path}: {e}") from None
-        return {"path": str(written), "step": m.kp.step_count, "bytes": written.stat().st_size}
+        return {"path": str(written), "step": step, "bytes": written.stat().st_size}
 
     # ----- predict
 
