@@ -97,6 +97,50 @@ def _coverage(d2: np.ndarray, mask: np.ndarray, s: float) -> float | None:
     return float((d2[m] <= s * s).mean()) if m.any() else None
 
 
+REPORT_S = (1.0, 2.0, 3.0)  # coverage is reported at these Mahalanobis radii
+MIN_CLASS = 20  # keypoints a visibility class needs for its coverage to count in the worst-class figure
+
+
+def constant_d2(err: np.ndarray, inframe: np.ndarray) -> np.ndarray:
+    """d**2 of a constant isotropic covariance sigma**2 * I calibrated as keyloc calibrates its own (coverage at
+    s = 1 matched over every in-frame keypoint, nn_server/uncertainty/calibration.py fit_scale), but on the
+    held-out keypoints themselves, so the best such constant: d**2 = |e|**2 / sigma**2 with sigma**2 the
+    (1 - exp(-1/2))-quantile of |e|**2. The baseline a covariance that tracks the error must beat."""
+    e2 = np.where(np.isfinite(err), err * err, np.inf)
+    m = inframe & np.isfinite(e2)
+    if not m.any():
+        return np.full(err.shape, np.nan)
+    k = float(np.quantile(e2[m], 1.0 - np.exp(-0.5), method="inverted_cdf"))
+    return e2 / max(k, 1e-12)
+
+
+def worst_class_deviation(d2: np.ndarray, vis: np.ndarray, s: float = 1.0) -> float | None:
+    """max over the visibility classes (visible, occluded, self-occluded) with at least MIN_CLASS keypoints of
+    |coverage at s - (1 - exp(-s**2 / 2))|: small only when the covariances follow the error from one class to
+    the next (a constant covariance is too wide for visible and too narrow for occluded keypoints)."""
+    ideal = 1.0 - float(np.exp(-0.5 * s * s))
+    devs = []
+    for code in (3, 1, 2):
+        c = _coverage(d2, vis == code, s) if ((vis == code) & np.isfinite(d2)).sum() >= MIN_CLASS else None
+        if c is not None:
+            devs.append(abs(c - ideal))
+    return max(devs) if devs else None
+
+
+def confidence_numbers(per: list[dict], add_ok: np.ndarray) -> dict:
+    """Pose confidence on the held-out poses: the share of wrong poses (ADD >= 0.1 d) flagged (not valid) and
+    of correct ones kept (valid); frames without a pose are left out (they are refused whatever the score)."""
+    valid = np.array([bool((m.get("confidence") or {}).get("valid")) for m in per])
+    posed = np.array([bool(m["success"]) for m in per])
+    wrong, right = posed & ~add_ok, posed & add_ok
+    return {
+        "confidence_wrong_flagged": float((~valid[wrong]).mean()) if wrong.any() else None,
+        "confidence_correct_kept": float(valid[right].mean()) if right.any() else None,
+        "n_wrong_poses": int(wrong.sum()),
+        "n_correct_poses": int(right.sum()),
+    }
+
+
 def demo_numbers(eval_metrics: dict, heldout_dir: Path, pool_dir: Path, width: int, height: int) -> dict:
     """The demo's headline figures from the evaluation's per-target errors and the held-out ground truth.
 
@@ -160,10 +204,15 @@ def demo_numbers(eval_metrics: dict, heldout_dir: Path, pool_dir: Path, width: i
         "success_rate": agg["success_rate"],
         "re_median_deg": err["re_deg"]["median"],
         "te_median_mm": None if err["te_m"]["median"] is None else 1e3 * err["te_m"]["median"],
-        "coverage_visible": [_coverage(d2, visible, s) for s in (1.0, 2.0)],
-        "coverage_occluded": [_coverage(d2, occluded, s) for s in (1.0, 2.0)],
-        "coverage_inframe": [_coverage(d2, inframe, s) for s in (1.0, 2.0)],
-        "coverage_ideal": [1 - float(np.exp(-0.5)), 1 - float(np.exp(-2.0))],
+        "coverage_s": list(REPORT_S),
+        "coverage_visible": [_coverage(d2, visible, s) for s in REPORT_S],
+        "coverage_occluded": [_coverage(d2, occluded, s) for s in REPORT_S],
+        "coverage_self_occluded": [_coverage(d2, vis == 2, s) for s in REPORT_S],
+        "coverage_inframe": [_coverage(d2, inframe, s) for s in REPORT_S],
+        "coverage_ideal": [1 - float(np.exp(-0.5 * s * s)) for s in REPORT_S],
+        "coverage_worst_class_deviation": worst_class_deviation(d2, vis),
+        "coverage_worst_class_deviation_constant": worst_class_deviation(constant_d2(e, inframe), vis),
+        **confidence_numbers(per, add_ok),
         "localizer_found_rate": loc.get("found_rate"),
         "localizer_centre_inside_rate": loc.get("centre_inside_rate"),
         "localizer_box_iou_median": (loc.get("box_iou") or {}).get("median"),
@@ -218,8 +267,16 @@ def report_markdown(m: dict) -> str:
         f"| 5° 5 cm recall | {_f(r['5deg_5cm'])} | – |",
         f"| median rotation / translation error | {_f(r['re_median_deg'], 2)}° / {_f(r['te_median_mm'], 1)} mm | – |",
         f"| median keypoint error, visible | {_f(r['kp_err_median_visible_px'], 2)} px | – |",
-        f"| coverage at s = 1 / 2, visible | {_pair(r['coverage_visible'])} | ideal {_pair(r['coverage_ideal'])} |",
-        f"| coverage at s = 1 / 2, occluded | {_pair(r['coverage_occluded'])} | ideal {_pair(r['coverage_ideal'])} |",
+        f"| coverage at s = 1 / 2 / 3, visible | {_pair(r['coverage_visible'])} | ideal {_pair(r['coverage_ideal'])} |",
+        f"| coverage at s = 1 / 2 / 3, occluded | {_pair(r['coverage_occluded'])} | ideal {_pair(r['coverage_ideal'])} |",
+        f"| coverage at s = 1 / 2 / 3, self-occluded | {_pair(r.get('coverage_self_occluded'))} | ideal "
+        f"{_pair(r['coverage_ideal'])} |",
+        f"| worst class's coverage error at s = 1: model / best constant covariance | "
+        f"{_f(r.get('coverage_worst_class_deviation'))} / {_f(r.get('coverage_worst_class_deviation_constant'))} "
+        "| ≤ 0.06 |",
+        f"| pose confidence: wrong poses flagged / correct kept | {_f(r.get('confidence_wrong_flagged'))} of "
+        f"{r.get('n_wrong_poses', 0)} / {_f(r.get('confidence_correct_kept'))} of {r.get('n_correct_poses', 0)} "
+        "| ≥ 0.9 / ≥ 0.9 |",
         f"| localiser: found / centre inside the GT box / median box IoU | {_f(r['localizer_found_rate'])} / "
         f"{_f(r['localizer_centre_inside_rate'])} / {_f(r['localizer_box_iou_median'])} | – |",
         f"| BOP AR_MSSD / AR_MSPD | {_f(r['bop_ar_mssd'])} / {_f(r['bop_ar_mspd'])} | – |",

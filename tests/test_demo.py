@@ -145,3 +145,55 @@ def test_calibrated_coverage_is_near_the_gaussian_ideal_at_one_and_two_sigma(dem
     assert m["results"]["coverage_inframe"][0] == pytest.approx(cov[1.0])
     cal = m["chosen_on_validation"]["calibration"]
     assert cal["n_keypoints"] > 0 and all(k > 0 for k in cal["softmax_bins"]["scales"])
+
+
+def test_the_covariances_follow_the_error_from_one_visibility_class_to_the_next(demo_run):
+    # One scale fitted at s = 1 makes any covariance, a constant one too, cover 39 % of all keypoints; only a
+    # covariance that grows with the error covers about 39 % of the visible AND of the occluded ones.
+    out, _ = demo_run
+    err, d2, _, vis = _per_keypoint(out)
+    err, d2, vis = err.ravel(), d2.ravel(), vis.ravel()
+    inframe = (vis != 0) & np.isfinite(err)
+    # the best constant isotropic covariance, its scale matched at s = 1 on these very keypoints
+    sigma2 = np.quantile((err[inframe]) ** 2, 1 - np.exp(-0.5), method="inverted_cdf")
+    d2_const = err**2 / sigma2
+
+    def worst(dd):
+        devs = []
+        for code in (3, 1, 2):
+            m = (vis == code) & np.isfinite(dd)
+            if m.sum() >= 20:
+                devs.append(abs(float((dd[m] <= 1.0).mean()) - (1 - np.exp(-0.5))))
+        return max(devs)
+
+    model, const = worst(d2), worst(d2_const)
+    print(f"worst class coverage error at s = 1: model {model:.3f}, best constant {const:.3f}")
+    r = json.loads((out / "metrics.json").read_text())["results"]
+    assert r["coverage_worst_class_deviation"] == pytest.approx(model)
+    assert r["coverage_worst_class_deviation_constant"] == pytest.approx(const)
+    # measured: the tiny preset 0.114 against 0.192; the 6-minute demo 0.046 against 0.312
+    assert model <= 0.8 * const, (model, const)
+
+
+def test_the_poses_are_floored_and_the_confidence_flags_wrong_poses_more_often_than_correct_ones(demo_run):
+    out, _ = demo_run
+    ev = json.loads((out / "evaluation" / "metrics.json").read_text())
+    run = next(iter(ev["runs"].values()))
+    diameter = ev["diameters_m"][0]
+    posed = [t for t in run["per_target"] if t["success"]]
+    correct = [t["add_m"] < 0.1 * diameter for t in posed]
+    valid = [bool(t["confidence"]["valid"]) for t in posed]
+    add_recall = sum(correct) / len(run["per_target"])
+    # measured with the tiny preset: ADD 0.4-0.5 on 30 frames after 1.5 minutes
+    assert add_recall >= 0.2, add_recall
+    flagged_wrong = [not v for v, c in zip(valid, correct) if not c]
+    flagged_right = [not v for v, c in zip(valid, correct) if c]
+    assert len(flagged_wrong) >= 3 and len(flagged_right) >= 3, (len(flagged_wrong), len(flagged_right))
+    rate_wrong, rate_right = np.mean(flagged_wrong), np.mean(flagged_right)
+    print(
+        f"flagged: {rate_wrong:.2f} of {len(flagged_wrong)} wrong, {rate_right:.2f} of {len(flagged_right)} correct"
+    )
+    assert rate_wrong > rate_right, (rate_wrong, rate_right)
+    r = json.loads((out / "metrics.json").read_text())["results"]
+    assert r["confidence_wrong_flagged"] == pytest.approx(rate_wrong)
+    assert r["confidence_correct_kept"] == pytest.approx(1 - rate_right)
