@@ -87,12 +87,21 @@ def main() -> None:
         st = loop.status()
         return st["steps_this_session"] / st["elapsed_s"], st["data_wait_fraction"]
 
+    def lanes_rate(lanes: int) -> float:
+        """Samples/s of Trainer.step_lanes with `lanes` pre-made batches per step (no data work)."""
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds / 2:
+            tr.step_lanes([batches[(n + i) % len(batches)] for i in range(lanes)])
+            n += lanes
+        return 16 * n / (time.perf_counter() - t0)
+
     bare_rate()  # warm-up
-    pairs, waits = [], []
+    pairs, waits, lane_pairs = [], [], []
     for _ in range(rounds):
         k, w = loop_rate()
         pairs.append((k, bare_rate()))
         waits.append(w)
+        lane_pairs.append((lanes_rate(2), lanes_rate(1)))
     k_rate = float(np.median([p[0] for p in pairs]))
     gflops = 3 * gflop_fwd * 16 * k_rate
     min_s = 0.05 if quick else 0.3
@@ -108,6 +117,17 @@ def main() -> None:
         f"{gflops / peak32:.2f} of fp32 torch.mm ({peak32:.0f} GFLOP/s), {gflops / peak16:.2f} of bf16 torch.mm "
         f"({peak16:.0f} GFLOP/s); data wait {100 * float(np.median(waits)):.1f} %",
         "bare loop, pre-made batches",
+    )
+    emit(
+        "keypoint stage with two lanes (Trainer.step_lanes: a batch per thread and core) vs one",
+        round(float(np.median([p[0] for p in lane_pairs])), 1),
+        round(float(np.median([p[1] for p in lane_pairs])), 1),
+        "samples/s",
+        ">= 1.5 on 2 idle cores",
+        round(median_ratio(lane_pairs), 3),
+        "CropNet batch 16 per lane, pre-made batches, 1 torch thread per lane; the demo's keypoint stage takes the "
+        "localiser's core this way once the localiser's budget is used",
+        "one lane (Trainer.step)",
     )
 
 

@@ -16,6 +16,7 @@ NCHW (channels_last alone is slower in fp32 on this CPU).
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import math
@@ -236,6 +237,7 @@ class Trainer:
         if self.channels_last:
             self.model.to(memory_format=torch.channels_last)
         self.train_module: torch.nn.Module = self.model  # DistributedDataParallel(model) under torchrun
+        self._lanes: list[torch.nn.Module] = []  # the model's copies for step_lanes
         if tc.optimizer == "adam":
             self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         elif tc.optimizer == "adamw":
@@ -421,6 +423,70 @@ class Trainer:
             self.optimizer.step()
             self.step_count += 1
             self.last_loss = float(loss.detach())
+            return {"loss": self.last_loss, "lr": lr, "grad_norm": gn, "step": self.step_count}
+
+    def step_lanes(self, batches: list[dict]) -> dict:
+        """One optimisation step on several batches at once, each forward/backward on its own thread and its
+        own copy of the model ("lanes": data parallel inside one process, for a core that would idle), their
+        gradients averaged into the model's before clipping and the optimizer step, as DDP averages them.
+
+        With torch at one intra-op thread each lane runs on one core; a lane's backward runs on the thread that
+        started it (CPU autograd), so the lanes overlap. Before the lanes run every copy takes the model's
+        parameters and buffers (so a copy's own batch-norm statistics update is dropped). With one batch this
+        is `step`. Returns step's dict, the loss the mean of the lanes'."""
+        if len(batches) == 1:
+            return self.step(batches[0])
+        with self.lock:
+            self.model.train()
+            lr = self.train_cfg.lr * lr_factor(self.train_cfg, self.step_count, self.progress)
+            for g in self.optimizer.param_groups:
+                g["lr"] = lr
+            while len(self._lanes) < len(batches) - 1:
+                self._lanes.append(copy.deepcopy(self.model))
+            replicas = [self.model, *self._lanes[: len(batches) - 1]]
+            # every copy starts from the model's weights (single steps may come between two lane steps)
+            with torch.no_grad():
+                main = self.model.state_dict()
+                for m in replicas[1:]:
+                    for k, v in m.state_dict().items():
+                        v.copy_(main[k])
+            losses: list = [None] * len(batches)
+            errors: list = []
+
+            def run(i: int) -> None:
+                try:
+                    m = replicas[i]
+                    m.train()
+                    m.zero_grad(set_to_none=True)
+                    with self._autocast():  # autocast is per thread: entered on each lane's own
+                        out = (self.train_module if i == 0 else m)(batches[i]["x"])
+                    loss = self.loss(out, batches[i])
+                    if not torch.isfinite(loss):
+                        raise FloatingPointError(f"non-finite loss at step {self.step_count}")
+                    loss.backward()
+                    losses[i] = float(loss.detach())
+                except Exception as e:  # re-raised on the calling thread
+                    errors.append(e)
+
+            threads = [threading.Thread(target=run, args=(i,), daemon=True) for i in range(1, len(batches))]
+            for th in threads:
+                th.start()
+            run(0)
+            for th in threads:
+                th.join()
+            if errors:
+                raise errors[0]
+            with torch.no_grad():
+                for params in zip(*(m.parameters() for m in replicas)):
+                    if params[0].grad is None:
+                        continue
+                    for q in params[1:]:
+                        params[0].grad.add_(q.grad)
+                    params[0].grad.div_(len(replicas))
+            gn = self.post_backward()
+            self.optimizer.step()
+            self.step_count += 1
+            self.last_loss = float(np.mean(losses))
             return {"loss": self.last_loss, "lr": lr, "grad_norm": gn, "step": self.step_count}
 
     def post_backward(self) -> float:

@@ -326,6 +326,9 @@ class StageLoop:
         self.max_steps = max_steps
         self.producer = producer
         self.to_batch = to_batch
+        # batches per optimisation step, each on its own thread and core (Trainer.step_lanes); the session
+        # raises it when another stage's core falls idle
+        self.lanes = 1
         self._threads: list[threading.Thread] = []
 
     def done(self) -> bool:
@@ -388,12 +391,13 @@ class StageLoop:
                     self.elapsed_s += t1 - t_last
                 t_last = t1
                 continue
+            batches = [batch, *self._more_batches(source, self.lanes - 1)]
             t1 = time.perf_counter()
             if self.steps:
                 self.data_wait_s += t1 - t0
             try:
                 self.trainer.progress = self.progress()
-                r = self.trainer.step(batch)
+                r = self.trainer.step_lanes(batches)
             except Exception as e:
                 self.error = f"{self.name} step: {type(e).__name__}: {e}"
                 self.stop_event.set()
@@ -408,6 +412,26 @@ class StageLoop:
                 self.history.append((r["step"], self.elapsed_s, r["loss"], r["lr"]))
             if self.on_step is not None:
                 self.on_step(self)
+
+    def _more_batches(self, source, n: int) -> list:
+        """Up to n more batches for the other lanes, waiting briefly: a lane without data is left idle this
+        step rather than holding the others back."""
+        import queue
+
+        out = []
+        for _ in range(n):
+            try:
+                b = source.get(timeout=0.5)
+            except queue.Empty:
+                break
+            if self.to_batch is not None:
+                if "error" in b:
+                    self.error = b["error"]
+                    self.stop_event.set()
+                    break
+                b = self.to_batch(b)
+            out.append(b)
+        return out
 
     def start(self) -> None:
         jobs = [(self._train, "train")]
@@ -453,6 +477,7 @@ class StageLoop:
             "loss_ema": self.loss_ema,
             "lr": self.history[-1][3] if self.history else None,
             "steps_per_s": self.steps / self.step_s if self.step_s > 0 else None,
+            "lanes": self.lanes,
             "data_wait_s": self.data_wait_s,
             "data_wait_fraction": self.data_wait_s / max(self.data_wait_s + self.step_s, 1e-9),
             "running": self.running(),

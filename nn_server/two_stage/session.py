@@ -33,6 +33,7 @@ from nn_server.two_stage.model import StageLoop, TwoStage
 
 DEFAULT_LEASE = 8
 LEASE_TIMEOUT_S = 10.0
+MAX_LANES = 4  # keypoint lanes at most: each holds a copy of the network and its gradients
 
 
 class RingViews:
@@ -245,8 +246,9 @@ class TwoStageSession:
         stages: tuple[str, ...] = ("keypoints", "localizer"),
         threads_after: int | None = None,
     ) -> None:
-        """threads_after: torch threads for the keypoint stage once the localiser's (shorter) budget is used, when
-        the two share this process's cores (the NN service training from a pool, with nothing else busy)."""
+        """threads_after: cores for the keypoint stage once the localiser's (shorter) budget is used, when the two
+        share this process's cores (the NN service training from a pool, with nothing else busy): it then takes
+        that many batches per step, each on its own thread (StageLoop.lanes, at most MAX_LANES)."""
         self.model = model
         self.source = source
         self.budget_s = float(budget_s)
@@ -285,11 +287,12 @@ class TwoStageSession:
         self.boosted = False
 
     def _on_localizer_step(self, loop: StageLoop) -> None:
+        # Lanes, not torch threads: a second intra-op thread barely speeds up these small convolutions
+        # (measured: 5.1 steps/s with one thread or two), while a second batch on its own thread and core
+        # does (Trainer.step_lanes; bench/train_two_stage.py).
         if loop.done() and self.threads_after and not self.boosted and "keypoints" in self.loops:
-            import torch
-
             self.boosted = True
-            torch.set_num_threads(int(self.threads_after))
+            self.loops["keypoints"].lanes = max(1, min(int(self.threads_after), MAX_LANES))
 
     def _maker(self, name: str, bs: int):
         backdrops = self.backdrops[name]
