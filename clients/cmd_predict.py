@@ -92,6 +92,13 @@ def add_parser(subparsers) -> None:
         default="raw",
         help="how the image travels to the NN service (raw: fastest on loopback; png: lossless, smaller)",
     )
+    p.add_argument(
+        "--max-instances",
+        type=int,
+        default=0,
+        help="find up to N instances of the object (two-stage models): the result is then {instances: [one "
+        "predict result each], n_instances}; 0 (default): the best one, as a single result",
+    )
     p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
     cli.add_endpoints(p)
     p.set_defaults(func=run)
@@ -123,13 +130,23 @@ def load_mesh_for_overlay(keypoints):
 
 def write_overlay(path: Path, image, result: dict, camera, mesh, sigma: float) -> None:
     import cv2
+
+    from keyloc.camera import undistort_image
+
+    results = result["instances"] if "instances" in result else [result]
+    if results and results[0].get("image_frame") == "undistorted":
+        image = undistort_image(image, camera)
+    for r in results:  # each instance drawn over the others
+        image = _draw_result(image, r, camera, mesh, sigma)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), image[:, :, ::-1])
+
+
+def _draw_result(image, result: dict, camera, mesh, sigma: float):
     import numpy as np
 
     from clients.overlay import draw_pose_overlay
-    from keyloc.camera import undistort_image
 
-    if result.get("image_frame") == "undistorted":
-        image = undistort_image(image, camera)
     kps = result["keypoints"]
     uv = np.array([k["uv"] for k in kps], np.float64).reshape(-1, 2)
     cov = np.array([k["cov"] for k in kps], np.float64).reshape(-1, 2, 2)
@@ -142,9 +159,9 @@ def write_overlay(path: Path, image, result: dict, camera, mesh, sigma: float) -
         )
     else:
         title = "no pose: " + "; ".join(pose.get("notes") or ["PnP failed"])
-    img = draw_pose_overlay(image, camera.K, R, t, mesh=mesh, uv=uv, cov=cov, sigma=sigma, title=title)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), img[:, :, ::-1])
+    if "instance" in result:
+        title = f"#{result['instance']} {title}"
+    return draw_pose_overlay(image, camera.K, R, t, mesh=mesh, uv=uv, cov=cov, sigma=sigma, title=title)
 
 
 def _images(path: Path) -> list[Path]:
@@ -206,6 +223,12 @@ def check_inputs(args, images: list[Path], camera, bop_scene: bool) -> None:
             f"--mc {args.mc}: the number of MC-dropout passes must lie in [{MC_RANGE[0]}, {MC_RANGE[1]}] "
             "(1 = deterministic)"
         )
+    if args.max_instances < 0:  # (the NN service names its upper bound, PROTOCOL.md)
+        raise ValueError(f"--max-instances {args.max_instances}: must be 0 (the best instance) or more")
+    if args.max_instances and args.runtime == "onnx":
+        raise ValueError("--max-instances runs through the services: not with --runtime onnx")
+    if args.max_instances and args.prior:
+        raise ValueError("--max-instances with --prior: a prior describes one instance")
     if bop_scene:
         return  # each image's camera is made from its own size
     for img in images:
@@ -403,16 +426,21 @@ def run(args) -> int:
                 if cameras is not None:
                     camera = cameras[img_path.stem]
                 image, decode_ms = read_image(img_path)
-                result = predictor.predict(image, camera, prior_uv, prior_valid, decode_ms=decode_ms)
+                if args.max_instances:
+                    result = predictor.predict_instances(image, camera, args.max_instances, decode_ms)
+                    posed = [r for r in result["instances"] if r["pose"].get("success")]
+                else:
+                    result = predictor.predict(image, camera, prior_uv, prior_valid, decode_ms=decode_ms)
+                    posed = [result] if result["pose"].get("success") else []
                 result["image"] = str(img_path)
                 if robot is not None:
                     _add_robot_fields(result, robot)
                 written += _write_result(args, img_path, image, result, camera, mesh, batch)
-                if not result["pose"].get("success"):
+                if not posed:
                     status = 2
                 else:
                     n_pose += 1
-                    n_valid += bool((result.get("confidence") or {}).get("valid"))
+                    n_valid += any(bool((r.get("confidence") or {}).get("valid")) for r in posed)
     except RemoteError as e:
         # the NN service refuses a keypoint set that is not the model's (field keypoints_sha256)
         refusal = None

@@ -176,12 +176,15 @@ class Predictor:
         prior_uv: np.ndarray | None = None,
         prior_valid: np.ndarray | None = None,
         box: np.ndarray | None = None,
+        max_instances: int = 0,
     ) -> dict:
         args: dict = dict(self.nn_args)
         if self.config.mc is not None:
             args["t"] = int(self.config.mc)
         if box is not None:
             args["box"] = [float(v) for v in box]
+        if max_instances:
+            args["max_instances"] = int(max_instances)
         if self.config.cov_method:
             args["method"] = self.config.cov_method  # the NN service's name for the covariance method
         if self.keypoints.sha256:
@@ -241,8 +244,9 @@ class Predictor:
         """The `keypoints(box)` callable of estimate.estimate: the NN service's reply with uv, cov and score as
         arrays (a not-found reply as it is)."""
 
-        def keypoints(box: np.ndarray | None) -> dict:
-            nn = self.nn_predict(image, prior_uv, prior_valid, box=box)
+        def keypoints(box: np.ndarray | None, max_instances: int = 0) -> dict:
+            more = {"max_instances": max_instances} if max_instances else {}  # (the ONNX runtime finds one)
+            nn = self.nn_predict(image, prior_uv, prior_valid, box=box, **more)
             if nn.get("found") is False:
                 return nn
             kps = nn["keypoints"]
@@ -297,12 +301,57 @@ class Predictor:
             raise ValueError(
                 f"image is {image.shape[1]}x{image.shape[0]} but the camera is {camera.width}x{camera.height}"
             )
-        undistorted = camera.has_distortion
-        if undistorted:
+        if camera.has_distortion:
             image = undistort_image(image, camera)
         t1 = time.perf_counter()
+        return self._predict_one(self.keypoint_prediction(image, prior_uv, prior_valid), camera, prior_uv,
+                                 decode_ms, t0, t1)  # fmt: skip
+
+    def predict_instances(
+        self, image: np.ndarray, camera: Camera, max_instances: int, decode_ms: float = 0.0
+    ):
+        """Every instance of the object in the image (at most max_instances, best first): {"instances": [the
+        predict result of each], "n_instances", "timing_ms"}. One localiser pass finds them all (the predict op's
+        max_instances), then each is cropped at its own box; an image without the object gives no instance."""
+        t0 = time.perf_counter()
+        if image.shape[:2] != (camera.height, camera.width):
+            raise ValueError(
+                f"image is {image.shape[1]}x{image.shape[0]} but the camera is {camera.width}x{camera.height}"
+            )
+        if camera.has_distortion:
+            image = undistort_image(image, camera)
+        t1 = time.perf_counter()
+        keypoints = self.keypoint_prediction(image)
+        first = keypoints(None, max_instances=max_instances)
+        results = []
+        for i, inst in enumerate(first.get("instances") or []):
+
+            def kps(box, i=i, inst=inst):
+                if box is None and i == 0:
+                    return first
+                r = keypoints(inst["box"] if box is None else box)
+                if box is None:  # this instance's own detection: the localiser found it
+                    r.update(box_source="localizer", localizer_score=inst["score"])
+                return r
+
+            t_i = time.perf_counter()
+            r = self._predict_one(kps, camera, None, decode_ms if i == 0 else 0.0, t0 if i == 0 else t_i,
+                                  t1 if i == 0 else t_i)  # fmt: skip
+            r["instance"] = i
+            results.append(r)
+        return {
+            "instances": results,
+            "n_instances": len(results),
+            "localizer_best_score": first.get("localizer_score"),
+            "timing_ms": {"total": decode_ms + 1e3 * (time.perf_counter() - t0)},
+        }
+
+    def _predict_one(
+        self, keypoints, camera: Camera, prior_uv, decode_ms: float, t0: float, t1: float
+    ) -> dict:
+        """The predict result of one instance from its `keypoints(box)` callable (module doc)."""
+        undistorted = camera.has_distortion
         nn_s = [0.0]  # time spent in the NN service's predict calls (both passes with refine)
-        keypoints = self.keypoint_prediction(image, prior_uv, prior_valid)
 
         def timed(box: np.ndarray | None) -> dict:
             t = time.perf_counter()

@@ -328,6 +328,10 @@ class SingleNetwork(ServedModel):
         image = _image(buffers)
         prior_uv, prior_valid = _prior(buffers, k)
         box = _box(args)
+        if V.get_int(args, "max_instances", 0, lo=0) > 1:
+            raise _bad(
+                "max_instances", "a single network predicts one instance: a two-stage model finds several"
+            )
         sha = V.get_str(args, "keypoints_sha256", "")
         if sha and tr.keypoints_sha256 and sha != tr.keypoints_sha256:
             raise _bad("keypoints_sha256", f"the model was trained for keypoint set {tr.keypoints_sha256}")

@@ -439,15 +439,17 @@ class NNClient(_Common):
         bf16: bool | None = None,
         decoder: str | None = None,
         calibrated: bool | None = None,
+        max_instances: int | None = None,
         timeout_s: float | None = None,
         retries: int | None = None,
         wait_busy_s: float = 0.0,
     ) -> tuple[Result, Buffers]:
         """Keypoints for one image (uint8 HxWx3 array, or protocol.service.Image for PNG/JPEG); buffers
-        `heatmaps`/`samples` when asked for. `decoder`, `calibrated`: two-stage models."""
+        `heatmaps`/`samples` when asked for. `decoder`, `calibrated`, `max_instances`: two-stage models."""
         a = _args(
             decoder=decoder,
             calibrated=calibrated,
+            max_instances=max_instances,
             t=t,
             box=box,
             method=method,

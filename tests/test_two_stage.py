@@ -219,3 +219,97 @@ def test_keyloc_train_from_a_pool_writes_a_two_stage_checkpoint_and_resumes(obj,
     assert r.returncode == 0, r.stderr[-2000:]
     ck2 = load_checkpoint(tmp_path / "m.pt")
     assert ck2["step"] > ck["step"] and ck2["two_stage"]["elapsed_s"]["keypoints"] > used["keypoints"] + 3
+
+
+def _two_copies(obj, held):
+    """A 160x120 render with two copies of the object side by side (the orientations of two held-out frames),
+    and each copy's ground-truth keypoints and box."""
+    from keyloc.camera import project
+    from keyloc.render.renderer import Renderer, SceneObject
+
+    _, lm, _, kp_json, _ = obj
+    xyz = np.array([k["xyz"] for k in kp_json["keypoints"]])
+    K = np.array([[160.0, 0, 79.5], [0, 160.0, 59.5], [0, 0, 1]])
+    poses = [(held[0].instances[0].R, np.array([-0.075, 0.0, 0.36])),
+             (held[1].instances[0].R, np.array([0.075, 0.0, 0.36]))]  # fmt: skip
+    with Renderer(160, 120) as r:
+        img = r.render([SceneObject(lm.mesh, R, t) for R, t in poses], K, bg_color=(90, 90, 90)).rgb
+    gt = []
+    for R, t in poses:
+        v = project(lm.mesh.vertices, K, R, t)[0]
+        gt.append({"uv": project(xyz, K, R, t)[0], "box": [*v.min(0), *v.max(0)]})
+    return img, gt
+
+
+def test_two_instances_in_one_frame_are_both_found_and_each_crop_keeps_to_its_own(obj, trained):
+    m = trained[0]
+    img, gt = _two_copies(obj, trained[2])
+    found, _ = m.detect(img, 4)
+    print("instances", [(round(d["score"], 2), [round(v) for v in d["box"]]) for d in found])
+    assert len(found) == 2
+    for j, g in enumerate(gt):  # each copy has exactly one detection whose centre lies in its box
+        b = g["box"]
+        inside = [d for d in found if b[0] <= d["centre"][0] <= b[2] and b[1] <= d["centre"][1] <= b[3]]
+        assert len(inside) == 1
+        r = m.predict(img, np.asarray(inside[0]["box"]), t=1)
+        own = np.median(np.linalg.norm(r["uv"] - g["uv"], axis=1))
+        other = np.median(np.linalg.norm(r["uv"] - gt[1 - j]["uv"], axis=1))
+        assert own < other / 3, (own, other)
+
+
+def test_an_image_without_the_object_has_no_instance(trained):
+    grey = np.full((120, 160, 3), 90, np.uint8)
+    found, best = trained[0].detect(grey, 4)
+    assert found == [] and best < trained[0].min_score
+
+
+def test_predict_with_max_instances_gives_one_posed_result_per_instance_through_the_services(
+    obj, trained, scene_service, nn_service, tmp_path
+):
+    import json
+    import subprocess
+    import sys
+
+    import cv2
+
+    from clients.predictor import PredictConfig, Predictor, load_keypoint_set
+    from keyloc.camera import Camera
+    from tests.conftest import REPO
+
+    m, _, held, _ = trained
+    img, gt = _two_copies(obj, held)
+    model = m.save(tmp_path / "m.pt")
+    cam = Camera(np.array([[160.0, 0, 79.5], [0, 160.0, 59.5], [0, 0, 1]]), 160, 120)
+    ks = load_keypoint_set(obj[2])
+    with Predictor(scene_service, nn_service, model, ks, PredictConfig(mc=2)) as pr:
+        res = pr.predict_instances(img, cam, 4)
+        none = pr.predict_instances(np.full_like(img, 90), cam, 4)
+        single = pr.predict(img, cam)
+    assert res["n_instances"] == 2 and none["n_instances"] == 0 and none["instances"] == []
+    first, second = res["instances"]
+    assert first["box_source"] == second["box_source"] == "localizer" and first["box"] != second["box"]
+    assert first["localizer_score"] >= second["localizer_score"] >= m.min_score
+    # the single-instance result is the first instance's (the same crop, keypoints and pose)
+    assert [k["uv"] for k in single["keypoints"]] == [k["uv"] for k in first["keypoints"]]
+    for r in res["instances"]:
+        assert len(r["keypoints"]) == len(ks.names) and "pose" in r and "confidence" in r
+    # each instance's pose (when PnP found one) lies nearer its own copy than the other
+    centres = [np.array([-0.075, 0.0, 0.36]), np.array([0.075, 0.0, 0.36])]
+    for r in res["instances"]:
+        if r["pose"].get("success"):
+            d = [np.linalg.norm(np.asarray(r["pose"]["t"]) - c) for c in centres]
+            u = (r["box"][0] + r["box"][2]) / 2  # the copy whose box centre is nearest this detection's
+            own = int(np.argmin([abs(u - (g["box"][0] + g["box"][2]) / 2) for g in gt]))
+            assert d[own] < d[1 - own], (d, own)
+    # the CLI writes the list, and one overlay with both
+    cv2.imwrite(str(tmp_path / "two.png"), img[:, :, ::-1])
+    (tmp_path / "cam.json").write_text(json.dumps({"K": cam.K.tolist(), "width": 160, "height": 120}))
+    cmd = [sys.executable, "-m", "clients.cli", "predict", "--model", str(model), "--image", str(tmp_path / "two.png"),
+           "--camera", str(tmp_path / "cam.json"), "--keypoints", str(obj[2]), "--out", str(tmp_path / "r.json"),
+           "--overlay", str(tmp_path / "o.png"), "--max-instances", "4", "--mc", "2",
+           "--scene", scene_service, "--nn", nn_service]  # fmt: skip
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert p.returncode in (0, 2), p.stderr[-2000:]
+    out = json.loads((tmp_path / "r.json").read_text())
+    assert out["n_instances"] == 2 and [r["instance"] for r in out["instances"]] == [0, 1]
+    assert (tmp_path / "o.png").stat().st_size > 0

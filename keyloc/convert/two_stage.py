@@ -17,6 +17,25 @@ import numpy as np
 from keyloc.affine import crop_to_image
 
 VISIBLE_SCORE = 0.1  # a keypoint whose score is at least this is reported visible_pred
+INSTANCE_NMS_IOU = 0.5  # two detections whose boxes overlap more than this are one instance
+PEAKS_PER_INSTANCE = 3  # localiser peaks looked at per instance asked for (NMS removes some)
+
+
+def select_instances(
+    dets: list[dict], min_score: float, max_instances: int, nms_iou: float = INSTANCE_NMS_IOU
+):
+    """The instances among localiser detections (best first): those scoring at least min_score, greedily
+    non-maximum suppressed (a detection is dropped when its box's IoU with a kept one exceeds nms_iou, as in
+    CenterNet and DOPE's peak picking), at most max_instances of them."""
+    from keyloc.convert.crop import box_iou
+
+    kept: list[dict] = []
+    for d in sorted(dets, key=lambda d: -d["score"]):
+        if d["score"] < min_score or len(kept) >= max_instances:
+            break
+        if all(box_iou(d["box"], k["box"]) <= nms_iou for k in kept):
+            kept.append(d)
+    return kept
 
 
 class TwoStageFlow:
@@ -39,6 +58,26 @@ class TwoStageFlow:
     def calibration_scale(self, score: np.ndarray) -> float | np.ndarray:
         raise NotImplementedError
 
+    def detect(self, image: np.ndarray, max_instances: int) -> tuple[list[dict], float]:
+        """(the object's instances in the image, best first: select_instances over the localiser's peaks, each
+        {"score", "box", "centre", "size"} in image px, empty when none scores min_score; the best peak's
+        score)."""
+        dets = self.localize(image, top_k=PEAKS_PER_INSTANCE * max_instances)
+        best = max((d["score"] for d in dets), default=0.0)
+        return select_instances(dets, self.min_score, max_instances), best
+
+    def not_found(self, loc_score: float, localizer_ms: float) -> dict:
+        """predict's result when the localiser's best score loc_score is below min_score."""
+        return {
+            "found": False,
+            "reason": f"the localiser's best score {loc_score:.3f} is below {self.min_score} "
+            "(object absent, or not recognisable)",
+            "box": None,
+            "box_source": "localizer",
+            "localizer_score": loc_score,
+            "timing_ms": {"localizer": localizer_ms},
+        }
+
     def predict(
         self,
         image: np.ndarray,
@@ -59,15 +98,7 @@ class TwoStageFlow:
             dets = self.localize(image, top_k=1)
             loc_score = dets[0]["score"] if dets else 0.0
             if not dets or loc_score < self.min_score:
-                return {
-                    "found": False,
-                    "reason": f"the localiser's best score {loc_score:.3f} is below {self.min_score} "
-                    "(object absent, or not recognisable)",
-                    "box": None,
-                    "box_source": "localizer",
-                    "localizer_score": loc_score,
-                    "timing_ms": {"localizer": 1e3 * (time.perf_counter() - t0)},
-                }
+                return self.not_found(loc_score, 1e3 * (time.perf_counter() - t0))
             box = dets[0]["box"]
             source = "localizer"
         t1 = time.perf_counter()

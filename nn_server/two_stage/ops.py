@@ -21,6 +21,7 @@ from protocol import validate as V
 from protocol.errors import OpError
 
 MAX_MINUTES = 7 * 24 * 60
+MAX_INSTANCES = 64  # predict's max_instances at most
 
 
 def _bad(field: str, message: str) -> OpError:
@@ -320,11 +321,30 @@ class TwoStageModel(ServedModel):
         seed = V.get_int(args, "seed", 0, lo=0)
         decoder = V.get_str(args, "decoder", m.config.decoder, choices=DECODERS)
         calibrated = V.get_bool(args, "calibrated", True)
+        max_instances = V.get_int(args, "max_instances", 0, lo=0, hi=MAX_INSTANCES)
+        if max_instances and box is not None:
+            raise _bad("max_instances", "detects instances with the localiser: not with a caller's box")
         t0 = time.perf_counter()
         with m.kp.lock, m.loc.lock:
-            r = m.predict(image, box, t=t, seed=seed, decoder=decoder, calibrated=calibrated)
+            instances = None
+            if max_instances:
+                # every instance's box; the keypoints of the best one (a caller crops the others with their box)
+                instances, best = m.detect(image, max_instances)
+                box = np.asarray(instances[0]["box"], np.float64) if instances else None
+            t_loc = time.perf_counter()
+            if instances == []:
+                r = m.not_found(best, (t_loc - t0) * 1e3)
+            else:
+                r = m.predict(image, box, t=t, seed=seed, decoder=decoder, calibrated=calibrated)
+        if instances:
+            r["box_source"], r["localizer_score"] = "localizer", instances[0]["score"]
+            r["timing_ms"]["localizer"] = 1e3 * (t_loc - t0)
         info = {"name": "two_stage", "step": m.kp.step_count, "keypoints_sha256": m.keypoints_sha256}
         res = predict_reply(r, info, m.keypoint_names, t, seed)
+        if instances is not None:
+            res["instances"] = [
+                {"score": float(d["score"]), "box": [float(v) for v in d["box"]]} for d in instances
+            ]
         timing = dict(r["timing_ms"])
         timing["total"] = 1e3 * (time.perf_counter() - t0)
         res["timing_ms"] = timing
