@@ -26,14 +26,18 @@ def select_instances(
 ):
     """The instances among localiser detections (best first): those scoring at least min_score, greedily
     non-maximum suppressed (a detection is dropped when its box's IoU with a kept one exceeds nms_iou, as in
-    CenterNet and DOPE's peak picking), at most max_instances of them."""
+    CenterNet and DOPE's peak picking), at most max_instances of them; a box under a pixel wide or high is
+    skipped."""
     from keyloc.convert.crop import box_iou
 
     kept: list[dict] = []
     for d in sorted(dets, key=lambda d: -d["score"]):
         if d["score"] < min_score or len(kept) >= max_instances:
             break
-        if all(box_iou(d["box"], k["box"]) <= nms_iou for k in kept):
+        b = d["box"]
+        if not (b[2] > b[0] and b[3] > b[1]):
+            continue  # a box under a pixel wide is no instance (and no box a caller could send back)
+        if all(box_iou(b, k["box"]) <= nms_iou for k in kept):
             kept.append(d)
     return kept
 
