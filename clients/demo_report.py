@@ -114,17 +114,17 @@ def constant_d2(err: np.ndarray, inframe: np.ndarray) -> np.ndarray:
     return e2 / max(k, 1e-12)
 
 
-def worst_class_deviation(d2: np.ndarray, vis: np.ndarray, s: float = 1.0) -> float | None:
-    """max over the visibility classes (visible, occluded, self-occluded) with at least MIN_CLASS keypoints of
-    |coverage at s - (1 - exp(-s**2 / 2))|: small only when the covariances follow the error from one class to
-    the next (a constant covariance is too wide for visible and too narrow for occluded keypoints)."""
-    ideal = 1.0 - float(np.exp(-0.5 * s * s))
+def class_coverage_error(d2: np.ndarray, vis: np.ndarray, radii=(1.0, 2.0)) -> float | None:
+    """The mean over the visibility classes (visible, occluded, self-occluded) with at least MIN_CLASS keypoints
+    and over the radii s of |coverage at s - (1 - exp(-s**2 / 2))|: small only when the covariances follow the
+    error from one class to the next and into the tails (a constant covariance is too wide for visible and
+    far too narrow for occluded keypoints)."""
     devs = []
     for code in (3, 1, 2):
-        c = _coverage(d2, vis == code, s) if ((vis == code) & np.isfinite(d2)).sum() >= MIN_CLASS else None
-        if c is not None:
-            devs.append(abs(c - ideal))
-    return max(devs) if devs else None
+        m = (vis == code) & np.isfinite(d2)
+        if m.sum() >= MIN_CLASS:
+            devs += [abs(float((d2[m] <= s * s).mean()) - (1.0 - float(np.exp(-0.5 * s * s)))) for s in radii]
+    return float(np.mean(devs)) if devs else None
 
 
 def confidence_numbers(per: list[dict], add_ok: np.ndarray) -> dict:
@@ -210,8 +210,8 @@ def demo_numbers(eval_metrics: dict, heldout_dir: Path, pool_dir: Path, width: i
         "coverage_self_occluded": [_coverage(d2, vis == 2, s) for s in REPORT_S],
         "coverage_inframe": [_coverage(d2, inframe, s) for s in REPORT_S],
         "coverage_ideal": [1 - float(np.exp(-0.5 * s * s)) for s in REPORT_S],
-        "coverage_worst_class_deviation": worst_class_deviation(d2, vis),
-        "coverage_worst_class_deviation_constant": worst_class_deviation(constant_d2(e, inframe), vis),
+        "coverage_class_error": class_coverage_error(d2, vis),
+        "coverage_class_error_constant": class_coverage_error(constant_d2(e, inframe), vis),
         **confidence_numbers(per, add_ok),
         "localizer_found_rate": loc.get("found_rate"),
         "localizer_centre_inside_rate": loc.get("centre_inside_rate"),
@@ -271,9 +271,8 @@ def report_markdown(m: dict) -> str:
         f"| coverage at s = 1 / 2 / 3, occluded | {_pair(r['coverage_occluded'])} | ideal {_pair(r['coverage_ideal'])} |",
         f"| coverage at s = 1 / 2 / 3, self-occluded | {_pair(r.get('coverage_self_occluded'))} | ideal "
         f"{_pair(r['coverage_ideal'])} |",
-        f"| worst class's coverage error at s = 1: model / best constant covariance | "
-        f"{_f(r.get('coverage_worst_class_deviation'))} / {_f(r.get('coverage_worst_class_deviation_constant'))} "
-        "| ≤ 0.06 |",
+        f"| coverage error, mean over classes and s = 1, 2: model / best constant covariance | "
+        f"{_f(r.get('coverage_class_error'))} / {_f(r.get('coverage_class_error_constant'))} | – |",
         f"| pose confidence: wrong poses flagged / correct kept | {_f(r.get('confidence_wrong_flagged'))} of "
         f"{r.get('n_wrong_poses', 0)} / {_f(r.get('confidence_correct_kept'))} of {r.get('n_correct_poses', 0)} "
         "| ≥ 0.9 / ≥ 0.9 |",

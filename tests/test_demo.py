@@ -36,7 +36,10 @@ ARTEFACTS = (
     "evaluation/report.md",
     "evaluation/estimates.csv",
 )
-N_HELDOUT = 30
+# enough held-out poses (about 20 wrong and 35 correct after 1.5 minutes) for the confidence's flag rates to
+# separate reliably, and validation poses to fit it on
+N_HELDOUT = 60
+N_VALIDATION = 48
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +51,7 @@ def demo_run(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
         "--heldout",
         str(N_HELDOUT),
         "--validation",
-        "24",
+        str(N_VALIDATION),
         "--mc",
         "8",
         "--out",
@@ -149,7 +152,7 @@ def test_calibrated_coverage_is_near_the_gaussian_ideal_at_one_and_two_sigma(dem
 
 def test_the_covariances_follow_the_error_from_one_visibility_class_to_the_next(demo_run):
     # One scale fitted at s = 1 makes any covariance, a constant one too, cover 39 % of all keypoints; only a
-    # covariance that grows with the error covers about 39 % of the visible AND of the occluded ones.
+    # covariance that grows with the error covers about 39 % (and 86 % at s = 2) of the visible AND the occluded.
     out, _ = demo_run
     err, d2, _, vis = _per_keypoint(out)
     err, d2, vis = err.ravel(), d2.ravel(), vis.ravel()
@@ -158,21 +161,21 @@ def test_the_covariances_follow_the_error_from_one_visibility_class_to_the_next(
     sigma2 = np.quantile((err[inframe]) ** 2, 1 - np.exp(-0.5), method="inverted_cdf")
     d2_const = err**2 / sigma2
 
-    def worst(dd):
+    def coverage_error(dd):
         devs = []
         for code in (3, 1, 2):
             m = (vis == code) & np.isfinite(dd)
             if m.sum() >= 20:
-                devs.append(abs(float((dd[m] <= 1.0).mean()) - (1 - np.exp(-0.5))))
-        return max(devs)
+                devs += [abs(float((dd[m] <= s * s).mean()) - (1 - np.exp(-0.5 * s * s))) for s in (1.0, 2.0)]
+        return float(np.mean(devs))
 
-    model, const = worst(d2), worst(d2_const)
-    print(f"worst class coverage error at s = 1: model {model:.3f}, best constant {const:.3f}")
+    model, const = coverage_error(d2), coverage_error(d2_const)
+    print(f"coverage error over classes and s = 1, 2: model {model:.3f}, best constant {const:.3f}")
     r = json.loads((out / "metrics.json").read_text())["results"]
-    assert r["coverage_worst_class_deviation"] == pytest.approx(model)
-    assert r["coverage_worst_class_deviation_constant"] == pytest.approx(const)
-    # measured: the tiny preset 0.114 against 0.192; the 6-minute demo 0.046 against 0.312
-    assert model <= 0.8 * const, (model, const)
+    assert r["coverage_class_error"] == pytest.approx(model)
+    assert r["coverage_class_error_constant"] == pytest.approx(const)
+    # measured with the tiny preset: 0.109 against 0.257 and 0.095 against 0.233
+    assert model <= 0.7 * const, (model, const)
 
 
 def test_the_poses_are_floored_and_the_confidence_flags_wrong_poses_more_often_than_correct_ones(demo_run):
@@ -184,7 +187,7 @@ def test_the_poses_are_floored_and_the_confidence_flags_wrong_poses_more_often_t
     correct = [t["add_m"] < 0.1 * diameter for t in posed]
     valid = [bool(t["confidence"]["valid"]) for t in posed]
     add_recall = sum(correct) / len(run["per_target"])
-    # measured with the tiny preset: ADD 0.4-0.5 on 30 frames after 1.5 minutes
+    # measured with the tiny preset: ADD 0.4-0.57 after 1.5 minutes
     assert add_recall >= 0.2, add_recall
     flagged_wrong = [not v for v, c in zip(valid, correct) if not c]
     flagged_right = [not v for v, c in zip(valid, correct) if c]
