@@ -11,7 +11,7 @@ from protocol import keyloc_version
 
 COMMANDS = (
     "seed", "annotate", "symmetry", "generate", "pool", "stream", "train", "export", "predict", "evaluate", "score",
-    "demo",
+    "demo", "sequence", "track",
 )  # fmt: skip
 
 
