@@ -297,12 +297,7 @@ class Predictor:
     ) -> dict:
         """The predict result of docs/formats.md (module doc) of one image from this camera."""
         t0 = time.perf_counter()
-        if image.shape[:2] != (camera.height, camera.width):
-            raise ValueError(
-                f"image is {image.shape[1]}x{image.shape[0]} but the camera is {camera.width}x{camera.height}"
-            )
-        if camera.has_distortion:
-            image = undistort_image(image, camera)
+        image = _pinhole_image(image, camera)
         t1 = time.perf_counter()
         return self._predict_one(self.keypoint_prediction(image, prior_uv, prior_valid), camera, prior_uv,
                                  decode_ms, t0, t1)  # fmt: skip
@@ -314,12 +309,7 @@ class Predictor:
         predict result of each], "n_instances", "timing_ms"}. One localiser pass finds them all (the predict op's
         max_instances), then each is cropped at its own box; an image without the object gives no instance."""
         t0 = time.perf_counter()
-        if image.shape[:2] != (camera.height, camera.width):
-            raise ValueError(
-                f"image is {image.shape[1]}x{image.shape[0]} but the camera is {camera.width}x{camera.height}"
-            )
-        if camera.has_distortion:
-            image = undistort_image(image, camera)
+        image = _pinhole_image(image, camera)
         t1 = time.perf_counter()
         keypoints = self.keypoint_prediction(image)
         first = keypoints(None, max_instances=max_instances)
@@ -409,6 +399,15 @@ class Predictor:
                 }
             )
         return out
+
+
+def _pinhole_image(image: np.ndarray, camera: Camera) -> np.ndarray:
+    """The image checked against the camera's size, undistorted to its pinhole K when it has distortion."""
+    if image.shape[:2] != (camera.height, camera.width):
+        raise ValueError(
+            f"image is {image.shape[1]}x{image.shape[0]} but the camera is {camera.width}x{camera.height}"
+        )
+    return undistort_image(image, camera) if camera.has_distortion else image
 
 
 def pose_arrays(pose: dict) -> tuple[np.ndarray, np.ndarray] | None:

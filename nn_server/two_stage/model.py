@@ -372,13 +372,9 @@ class StageLoop:
         while not self.done():
             t0 = time.perf_counter()
             try:
-                batch = source.get(timeout=0.1)
-                if self.to_batch is not None:
-                    if "error" in batch:
-                        self.error = batch["error"]
-                        self.stop_event.set()
-                        return
-                    batch = self.to_batch(batch)
+                batch = self._unpack(source.get(timeout=0.1))
+                if batch is None:
+                    return
             except queue.Empty:
                 if self.producer is not None and not self.producer.process.is_alive():
                     code = self.producer.process.exitcode
@@ -421,17 +417,24 @@ class StageLoop:
         out = []
         for _ in range(n):
             try:
-                b = source.get(timeout=0.5)
+                b = self._unpack(source.get(timeout=0.5))
             except queue.Empty:
                 break
-            if self.to_batch is not None:
-                if "error" in b:
-                    self.error = b["error"]
-                    self.stop_event.set()
-                    break
-                b = self.to_batch(b)
+            if b is None:
+                break
             out.append(b)
         return out
+
+    def _unpack(self, batch):
+        """A producer process's numpy batch as the trainer's tensors (to_batch), or None (and the stage stopped)
+        when it carries the producer's error; a producer thread's batch as it is."""
+        if self.to_batch is None:
+            return batch
+        if "error" in batch:
+            self.error = batch["error"]
+            self.stop_event.set()
+            return None
+        return self.to_batch(batch)
 
     def start(self) -> None:
         jobs = [(self._train, "train")]
