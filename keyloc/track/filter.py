@@ -34,18 +34,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import chdtri
 
-from keyloc.convert.refine import left_jacobian, so3_exp, so3_log
+from keyloc.convert.refine import left_jacobian, so3_exp
+from keyloc.convert.refine import nees as pose_nees
+from keyloc.convert.refine import pose_delta as pose_error
 
 DOF = 6
 
 
 # SO(3): keyloc.convert.refine owns exp, log and the left Jacobian (the same (δθ, δt) as cov6)
-
-
-def pose_error(R: np.ndarray, t: np.ndarray, R_ref: np.ndarray, t_ref: np.ndarray) -> np.ndarray:
-    """(log(R·R_refᵀ), t − t_ref): the (δθ, δt) of pose (R, t) about (R_ref, t_ref), cov6's parametrisation."""
-    R, R_ref = np.asarray(R, np.float64), np.asarray(R_ref, np.float64)
-    return np.concatenate([so3_log(R @ R_ref.T), np.asarray(t, np.float64) - np.asarray(t_ref, np.float64)])
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -189,9 +185,9 @@ def update(
 
 
 def nees(R_true: np.ndarray, t_true: np.ndarray, R: np.ndarray, t: np.ndarray, cov6: np.ndarray) -> float:
-    """eᵀ cov6⁻¹ e with e = (log(R_true·Rᵀ), t_true − t): χ²₆-distributed for a consistent estimate."""
-    e = pose_error(R_true, t_true, R, t)
-    return float(e @ np.linalg.solve(np.asarray(cov6, np.float64), e))
+    """eᵀ cov6⁻¹ e with e the (δθ, δt) between the estimate (R, t) and the truth (keyloc.convert.refine.nees):
+    χ²₆-distributed for a consistent estimate."""
+    return pose_nees(R, t, R_true, t_true, cov6)
 
 
 NEES_BAND = (4.0, 8.0)  # the mean NEES a consistent 6-dof pose filter is accepted with (issue 30's goal)

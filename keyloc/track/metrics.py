@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from keyloc.convert.refine import so3_log
 from keyloc.score.pose_error import add
 from keyloc.track import filter as F
 
@@ -28,12 +29,12 @@ CSV_COLUMNS = (
 
 
 def _rv(R) -> list[float]:
-    return [float(v) for v in F.so3_log(np.asarray(R, np.float64))]
+    return [float(v) for v in so3_log(np.asarray(R, np.float64))]
 
 
 def re_deg(R_e: np.ndarray, R_g: np.ndarray) -> float:
     """The rotation error angle in degrees, ‖log(R_e·R_gᵀ)‖."""
-    return float(np.degrees(np.linalg.norm(F.so3_log(R_e @ R_g.T))))
+    return float(np.degrees(np.linalg.norm(so3_log(R_e @ R_g.T))))
 
 
 def frame_errors(R, t, cov6, gt: tuple[np.ndarray, np.ndarray] | None, pts: np.ndarray) -> dict:
@@ -121,7 +122,7 @@ def static_pairs(gts: list, tol_m: float = 1e-9, tol_rad: float = 1e-9) -> list[
     for i in range(1, len(gts)):
         if (
             np.linalg.norm(gts[i][1] - gts[i - 1][1]) <= tol_m
-            and np.linalg.norm(F.so3_log(gts[i][0] @ gts[i - 1][0].T)) <= tol_rad
+            and np.linalg.norm(so3_log(gts[i][0] @ gts[i - 1][0].T)) <= tol_rad
         ):
             out.append(i)
     return out
