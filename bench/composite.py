@@ -4,13 +4,15 @@ trainer's data-wait fraction with its producer thread (goals: <= 2 ms per crop; 
 
 - crop: the time of TwoStage.keypoint_sample on a view read from a pool on disk (PNG decode included), against
   the time of render_frame for the same view's full 640x480 frame (what "render every sample" would cost);
-  the ratio is render / composite (how many composites one render buys).
+  the ratio is render / composite (how many composites one render buys). The notes add the time from a view
+  already decoded (training keeps an LRU of decoded views).
 - data wait: a StageLoop (compositing thread + training thread, the default CropNet, batch 16) runs for the
   budget; data_wait_fraction = time the trainer waited for a batch / its time in all.
 """
 
 from __future__ import annotations
 
+import shutil
 import time
 
 import numpy as np
@@ -42,6 +44,11 @@ def main() -> None:
     for _ in range(n_crops):
         model.keypoint_sample(views.get(int(rng.integers(len(views)))), rng, bd)
     ms_crop = 1e3 * (time.perf_counter() - t0) / n_crops
+    decoded = [views.get(i) for i in range(min(len(views), 128))]  # as training holds them (its view cache)
+    t0 = time.perf_counter()
+    for _ in range(n_crops):
+        model.keypoint_sample(decoded[int(rng.integers(len(decoded)))], rng, bd)
+    ms_cached = 1e3 * (time.perf_counter() - t0) / n_crops
     r = Renderer(640, 480)
     n_render = 8 if quick else 60
     render_frame(r, sample_frame(cfg, 0, 0), lm.mesh, kp)
@@ -57,7 +64,7 @@ def main() -> None:
         "ms",
         "<= 2 ms per crop",
         round(ms_render / ms_crop, 2),
-        "one thread; ratio = full-frame render time / composite time",
+        f"one thread; ratio = full-frame render time / composite time; {ms_cached:.3f} ms from a decoded view",
         "render_frame 640x480 with ground truth",
     )
 
@@ -78,6 +85,7 @@ def main() -> None:
         f"{st['steps_this_session']} steps in {budget:g} s; ratio = fraction / 5 % (below 1 meets the goal)",
         "goal",
     )
+    shutil.rmtree(views.pool.root, ignore_errors=True)  # the temporary pool bench_pool_and_model wrote
 
 
 if __name__ == "__main__":

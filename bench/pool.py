@@ -1,8 +1,10 @@
 """Pool rendering: views/s of keyloc's pool renderer against a bare single-sample pyrender loop rendering the same
 windows, in the same run (disk writes excluded), and the render_pool op through a real scene service.
 
-- keyloc: keyloc.control.pool.ViewRenderer.view(i): sample the frame, place the 64-px-grid window, render
-  RGB + depth (one single-sample pass), cut the patch, ray-cast the keypoints' visibility.
+- keyloc: keyloc.control.pool.ViewRenderer.view(i): sample the view (randomize.sample_view: the frame's pose,
+  intrinsics and its 1-3 randomized lights), place the 64-px-grid window, render RGB + depth (one single-sample
+  pass in the renderer's persistent scene, back faces culled because the demo object passes the renderer's
+  per-mesh culling test), cut the patch, ray-cast the keypoints' visibility.
 - baseline: a bare pyrender OffscreenRenderer (single-sample framebuffer patch) with the scene built once, set_pose
   per view, the same window size and the same camera (K with the principal point shifted, + 0.5), the same lights
   count (one directional light), returning RGB and depth: what rendering alone costs.

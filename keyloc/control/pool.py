@@ -1,7 +1,8 @@
 """Render the view pool (Control: render once, composite many). Format on disk: pool_format.py.
 
 View `i` of a pool seeded with `seed` is frame `i` of the randomizer (`sample_frame(config, seed, i)`: the pose,
-the intrinsics and the lights of the full frame) with the object alone, rendered only in a window around it:
+the intrinsics and the lights of the full frame, drawn by `sample_view`, which stops after them) with the object
+alone, rendered only in a window around it:
 
 - The window is the smallest square whose sides are multiples of 64 pixels that holds the projected convex hull
   of the mesh (plus 2 px), placed on llvmpipe's 64x64 tile grid of the full image (x0 = 0 mod 64, and the
@@ -31,9 +32,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from keyloc.control.randomize import RandomizationConfig, sample_frame
+from keyloc.control.randomize import RandomizationConfig, sample_view
 from keyloc.formats.pool import (
     POOL_FORMAT,
     POOL_VERSION,
@@ -111,7 +113,7 @@ def render_view(
     from keyloc.control.groundtruth import frame_lights, inside_image, keypoint_ground_truth
     from keyloc.render.renderer import SceneObject
 
-    p = sample_frame(config, seed, index)
+    p = sample_view(config, seed, index)  # frame `index`'s pose, intrinsics and lights, nothing else
     K = p.K_array()
     R, t = p.pose()
     W, H = p.width, p.height
@@ -129,20 +131,22 @@ def render_view(
         R, t = canonical_pose(R, t, symmetries)
         obj = [SceneObject(mesh=mesh, R=R, t=t)]
     mask = res.depth > 0
-    ys, xs = np.nonzero(mask)
+    rows = np.flatnonzero(mask.any(axis=1))  # the silhouette's rows and columns (cheaper than np.nonzero)
+    cols = np.flatnonzero(mask.any(axis=0))
     uv, z = project(kp_xyz, K, R, t)
-    if len(xs) == 0:
+    if len(cols) == 0:
         rgba = np.zeros((0, 0, 4), np.uint8)
         box = np.array([-1.0, -1.0, -1.0, -1.0])
         origin = (0, 0)
         vis = np.zeros(len(kp_xyz), np.int64)
     else:
-        if xs.min() == 0 or ys.min() == 0 or xs.max() == S - 1 or ys.max() == S - 1:
+        xa, xb, ya, yb = int(cols[0]), int(cols[-1]), int(rows[0]), int(rows[-1])
+        if xa == 0 or ya == 0 or xb == S - 1 or yb == S - 1:
             raise RuntimeError(f"view {index}: the silhouette touches its window (a bug in view_window)")
-        xa, xb, ya, yb = int(xs.min()), int(xs.max()), int(ys.min()), int(ys.max())
-        rgba = np.empty((yb - ya + 1, xb - xa + 1, 4), np.uint8)
-        rgba[..., :3] = res.rgb[ya : yb + 1, xa : xb + 1]
-        rgba[..., 3] = np.where(mask[ya : yb + 1, xa : xb + 1], 255, 0)
+        # the patch: RGB (black off the silhouette: premultiplied) and alpha 255 on it; cv2 interleaves the
+        # channels 8x faster than numpy's strided copy
+        rgba = cv2.cvtColor(np.ascontiguousarray(res.rgb[ya : yb + 1, xa : xb + 1]), cv2.COLOR_RGB2RGBA)
+        rgba[..., 3] = mask[ya : yb + 1, xa : xb + 1].view(np.uint8) * np.uint8(255)
         origin = (x0 + xa, y0 + ya)
         box = np.array([x0 + xa, y0 + ya, x0 + xb, y0 + yb], np.float64)
         _, _, vis = keypoint_ground_truth(kp_xyz, R, t, Kw, obj, res.instance, 0)
@@ -159,7 +163,7 @@ def render_view(
         z=z,
         vis=vis,
         box=box,
-        px_count=int(mask.sum()),
+        px_count=int(np.count_nonzero(mask)),
     )
 
 

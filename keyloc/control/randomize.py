@@ -351,6 +351,14 @@ def uniform_unit_vector(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross of two 3-vectors with the same products and differences, so the same bits, at a tenth of its
+    cost (it was half of a pool view's sampling)."""
+    a0, a1, a2 = (float(v) for v in a)
+    b0, b1, b2 = (float(v) for v in b)
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def look_rotation(forward_model: np.ndarray, up_model: np.ndarray) -> np.ndarray:
     """R (model -> camera) for a camera whose optical axis is `forward_model` and whose image 'up' (-y)
     is as close as possible to `up_model`; both given in the model frame."""
@@ -358,7 +366,7 @@ def look_rotation(forward_model: np.ndarray, up_model: np.ndarray) -> np.ndarray
     u = up_model / np.linalg.norm(up_model)
     y = -(u - np.dot(u, z) * z)
     y /= np.linalg.norm(y)
-    x = np.cross(y, z)
+    x = _cross3(y, z)
     return np.stack([x, y, z])
 
 
@@ -407,9 +415,9 @@ def _sample_rotation(config: RandomizationConfig, rng: np.random.Generator) -> t
     up = np.asarray(config.up_axis, dtype=np.float64)
     up /= np.linalg.norm(up)
     helper = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(up, helper)
+    e1 = _cross3(up, helper)
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up, e1)
+    e2 = _cross3(up, e1)
     elev = math.radians(_u(rng, config.elevation_range_deg))
     azim = float(rng.uniform(0.0, 2.0 * math.pi))
     roll = math.radians(_u(rng, config.upright_roll_range_deg))
@@ -628,6 +636,52 @@ def sample_prior(
     return R_p, t + dt, {"axis": axis.tolist(), "angle_deg": math.degrees(angle), "dt_m": dt.tolist()}
 
 
+def _sample_view_part(config: RandomizationConfig, rng: np.random.Generator):
+    """The first draws of a frame, what a pool view depends on: intrinsics, rotation, position, lights, ambient."""
+    K = _sample_K(config, rng)
+    R, rot_info = _sample_rotation(config, rng)
+    radius = float(config.object_radius_m)
+    d, uv, c_cam = _sample_center(config, rng, K, radius)
+    c_model = np.asarray(config.object_center_m, dtype=np.float64)
+    t = c_cam - R @ c_model
+    lights = _sample_lights(config, rng, c_cam, radius)
+    a = _u(rng, config.ambient_range)
+    return K, R, rot_info, d, uv, c_cam, t, lights, [a, a, a]
+
+
+@dataclass
+class ViewParams:
+    """What a pool view of frame `index` depends on (sample_view): its K, pose, lights and ambient, the values
+    sample_frame draws first (so they equal that frame's), without the background, extras and prior."""
+
+    seed: int
+    index: int
+    width: int
+    height: int
+    K: np.ndarray  # [3, 3]
+    R: np.ndarray  # [3, 3] T_cam_model
+    t: np.ndarray  # [3]
+    lights: list[LightParams]
+    ambient: list[float]
+
+    def K_array(self) -> np.ndarray:
+        return self.K
+
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.R, self.t
+
+
+def sample_view(config: RandomizationConfig, seed: int, index: int) -> ViewParams:
+    """The part of sample_frame(config, seed, index) a pool view needs (the pool's frame sampler): the same
+    values, drawn in the same order from the same generator, without drawing the rest of the frame."""
+    if config.object_center_m is None or config.object_radius_m is None:
+        raise ValueError(
+            "RandomizationConfig.object_center_m/object_radius_m unset: use for_mesh(config, mesh)"
+        )
+    K, R, _, _, _, _, t, lights, ambient = _sample_view_part(config, frame_rng(seed, index))
+    return ViewParams(int(seed), int(index), config.width, config.height, K, R, t, lights, ambient)
+
+
 def sample_frame(config: RandomizationConfig, seed: int, index: int) -> FrameParams:
     """All randomized values of frame `index` of the dataset/stream seeded with `seed`.
 
@@ -639,15 +693,8 @@ def sample_frame(config: RandomizationConfig, seed: int, index: int) -> FramePar
             "RandomizationConfig.object_center_m/object_radius_m unset: use for_mesh(config, mesh)"
         )
     rng = frame_rng(seed, index)
-    K = _sample_K(config, rng)
-    R, rot_info = _sample_rotation(config, rng)
+    K, R, rot_info, d, uv, c_cam, t, lights, ambient = _sample_view_part(config, rng)
     radius = float(config.object_radius_m)
-    d, uv, c_cam = _sample_center(config, rng, K, radius)
-    c_model = np.asarray(config.object_center_m, dtype=np.float64)
-    t = c_cam - R @ c_model
-    lights = _sample_lights(config, rng, c_cam, radius)
-    a = _u(rng, config.ambient_range)
-    ambient = [a, a, a]
     background = _sample_background(config, rng)
     extras = _sample_extras(config, rng, K, c_cam, radius)
     R_p, t_p, perr = sample_prior(config, rng, R, t)
