@@ -53,7 +53,7 @@ GOALS = {"pck5_visible": 0.95, "add_0.1d": 0.9, "minutes_total": 10.0}
 def add_parser(subparsers) -> None:
     summary = "the main job end to end on the bundled object: seed, pool, train both stages, evaluate, report"
     p = cli.add_command(subparsers, "demo", summary, __doc__)
-    p.add_argument("--minutes", type=float, default=6.0, help="training budget in minutes (default 6)")
+    p.add_argument("--minutes", type=float, default=7.5, help="training budget in minutes (default 7.5)")
     p.add_argument("--out", default=None, help="output folder (default runs/demo-<UTC time>/)")
     p.add_argument("--net", choices=sorted(NETS), default="default", help="network preset (default: default)")
     p.add_argument("-n", "--n-keypoints", dest="keypoints", type=int, default=10, help="keypoints to seed")
