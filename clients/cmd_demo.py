@@ -234,7 +234,8 @@ def train(nn, args, lm, kp_path: Path, model_path: Path, pool_dir: Path, net: di
                 f"{k} {v['step']} steps ({v['steps_per_s'] or 0:.2f}/s) loss {v['loss_ema'] or 0:.3g}"
                 for k, v in st["stages"].items()
             ]
-            prog = max(v["progress"] for v in st["stages"].values())
+            # the stage with the longest budget (the keypoint network) tells how much of the training is done
+            prog = min(v["progress"] for v in st["stages"].values())
             sys.stderr.write("\r" + f"train {prog:4.0%} | " + " | ".join(parts) + "   ")
             sys.stderr.flush()
         if st.get("finished") and not st.get("training"):

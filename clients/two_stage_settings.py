@@ -2,8 +2,14 @@
 
 `choose_and_calibrate(predict, ...)` takes `predict(decoder, refine, t) -> records` (one record per validation
 frame: the estimate and its ground truth) and
-1. picks the keypoint decoder ("dark" or "local") with the higher PCK@5px over visible keypoints (t = 1);
-2. keeps the refine pass (crop again at the box of the first pose) when it raises ADD < 0.1 d recall (t = 1);
+1. predicts the validation set at t = 1 with each keypoint decoder ("dark", "local"), with and without the
+   refine pass (crop again at the box of the first pose);
+2. keeps the default, DEFAULT_SETTINGS (dark, refine on: the better one over the runs measured so far), unless
+   another combination gets more poses right (ADD < 0.1 d) on enough frames to be told from chance: with b the
+   frames it gets right and the default wrong, and c the reverse, it must have b - c >= max(2, 2·sqrt(b + c))
+   (a paired sign test at about 2 sigma, `significantly_better`). Choosing by the raw difference picked
+   settings on validation differences of 0.002 PCK and 0.02 ADD (2 of 100 frames), which did not hold on the
+   held-out set;
 3. fits the covariance scales on every in-frame keypoint (visible and occluded) at t passes, one per bin of the
    keypoints' scores (nn_server/uncertainty/calibration.py fit_binned_scales), and reports coverage at s = 1, 2
    over visible and over occluded keypoints separately;
@@ -51,8 +57,26 @@ def dataset_records(dataset_dir, estimate: Callable) -> list[dict]:
     return out
 
 
+DEFAULT_SETTINGS = ("dark", True)  # (decoder, refine) kept unless validation shows another is better
+
+
+def significantly_better(alt_ok: np.ndarray, base_ok: np.ndarray) -> bool:
+    """Whether per-frame successes alt_ok beat base_ok on the same frames beyond chance: b - c >= max(2, 2·sqrt(b +
+    c)) with b = frames alt gets right and base wrong, c the reverse (the sign test on the b + c frames where they
+    differ, at about 2 standard deviations)."""
+    alt_ok, base_ok = np.asarray(alt_ok, bool), np.asarray(base_ok, bool)
+    b, c = int((alt_ok & ~base_ok).sum()), int((base_ok & ~alt_ok).sum())
+    return b - c >= max(2.0, 2.0 * np.sqrt(b + c))
+
+
 def pck5_and_add(records: list[dict], vertices: np.ndarray, diameter: float) -> tuple[float, float]:
     """(PCK@5px over visible keypoints, ADD < 0.1 d recall) of records; misses count."""
+    pck, ok = pck5_and_poses(records, vertices, diameter)
+    return pck, (float(np.mean(ok)) if len(ok) else 0.0)
+
+
+def pck5_and_poses(records: list[dict], vertices: np.ndarray, diameter: float) -> tuple[float, np.ndarray]:
+    """(PCK@5px over visible keypoints, whether each record's pose has ADD < 0.1 d); misses count."""
     from keyloc.score.pose_error import add
 
     e, ok = [], []
@@ -66,7 +90,7 @@ def pck5_and_add(records: list[dict], vertices: np.ndarray, diameter: float) -> 
         ) < (0.1 * diameter)
         ok.append(good)
     e = np.concatenate(e) if e else np.zeros(0)
-    return (float((e <= 5).mean()) if e.size else 0.0), (float(np.mean(ok)) if ok else 0.0)
+    return (float((e <= 5).mean()) if e.size else 0.0), np.asarray(ok, bool)
 
 
 def calibration_from_records(records: list[dict], t: int) -> dict:
@@ -164,16 +188,29 @@ def confidence_from_records(
 
 
 def choose_and_calibrate(predict: Callable, t: int, vertices: np.ndarray, diameter: float, log) -> dict:
-    """{"decoder", "refine", "validation", "validation_refine", "calibration"} (module doc); the calibration
+    """{"decoder", "refine", "validation" ({"dark", "dark+refine", ...: {"pck5", "add"}}), "calibration"} (module
+    doc); the calibration
     holds "pose_confidence" when it could be fitted."""
-    scores = {dec: pck5_and_add(predict(dec, False, 1), vertices, diameter) for dec in DECODERS}
-    decoder = max(DECODERS, key=lambda d: scores[d][0])
-    with_refine = pck5_and_add(predict(decoder, True, 1), vertices, diameter)
-    refine = with_refine[1] > scores[decoder][1]
+    runs = {
+        (d, r): pck5_and_poses(predict(d, r, 1), vertices, diameter) for d in DECODERS for r in (False, True)
+    }
+    best = max(runs, key=lambda k: (runs[k][1].mean(), runs[k][0]))  # most poses right, then PCK
+    chosen = DEFAULT_SETTINGS
+    if best != DEFAULT_SETTINGS and significantly_better(runs[best][1], runs[DEFAULT_SETTINGS][1]):
+        chosen = best
+    decoder, refine = chosen
     log(
         "validation (t = 1): "
-        + ", ".join(f"{d}: PCK@5 {s[0]:.3f} ADD {s[1]:.3f}" for d, s in scores.items())
-        + f"; {decoder} + refine: ADD {with_refine[1]:.3f} -> decoder {decoder}, refine {'on' if refine else 'off'}"
+        + ", ".join(
+            f"{d}{' + refine' if r else ''}: PCK@5 {v[0]:.3f} ADD {v[1].mean():.3f}"
+            for (d, r), v in runs.items()
+        )
+        + f" -> decoder {decoder}, refine {'on' if refine else 'off'}"
+        + (
+            ""
+            if chosen == best
+            else f" (the default; {best[0]}{' + refine' if best[1] else ''} is not better beyond chance)"
+        )
     )
     final = predict(decoder, refine, t)
     cal = calibration_from_records(final, t)
@@ -198,7 +235,9 @@ def choose_and_calibrate(predict: Callable, t: int, vertices: np.ndarray, diamet
     return {
         "decoder": decoder,
         "refine": bool(refine),
-        "validation": {d: {"pck5": s[0], "add": s[1]} for d, s in scores.items()},
-        "validation_refine": {"pck5": with_refine[0], "add": with_refine[1]},
+        "validation": {
+            f"{d}{'+refine' if r else ''}": {"pck5": v[0], "add": float(v[1].mean())}
+            for (d, r), v in runs.items()
+        },
         "calibration": cal,
     }
