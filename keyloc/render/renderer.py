@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
+from keyloc.pixels import intrinsics
 from keyloc.render import gl
 
 pyrender = gl.import_pyrender()
@@ -418,7 +419,7 @@ class Renderer:
         side = CULL_TEST_SIDE
         d = 2.5 * r
         f = 0.45 * side * math.sqrt(d * d - r * r) / r  # the bounding sphere fills 90 % of the image
-        K = np.array([[f, 0.0, (side - 1) / 2.0], [0.0, f, (side - 1) / 2.0], [0.0, 0.0, 1.0]])
+        K = intrinsics(f, f, (side - 1) / 2.0, (side - 1) / 2.0)
         n = CULL_TEST_VIEWS
         k = np.arange(n) + 0.5  # a Fibonacci sphere of view directions
         zs = 1.0 - 2.0 * k / n

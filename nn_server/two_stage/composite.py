@@ -127,7 +127,7 @@ def image_region_mask(
     sx, sy = A[0, 0], A[1, 1]
     ends_u = ((0 - A[0, 2]) / sx, (w - 1 - A[0, 2]) / sx)  # u and v are monotone: their ends decide
     ends_v = ((0 - A[1, 2]) / sy, (h - 1 - A[1, 2]) / sy)
-    if all(-0.5 <= x < W - 0.5 for x in ends_u) and all(-0.5 <= y < H - 0.5 for y in ends_v):
+    if in_pixel_range(np.array(ends_u), W).all() and in_pixel_range(np.array(ends_v), H).all():
         return None
     u = (np.arange(w) - A[0, 2]) / sx
     v = (np.arange(h) - A[1, 2]) / sy
