@@ -409,21 +409,35 @@ class Trainer:
         """One optimisation step on a batch from make_batch; returns {"loss", "lr", "grad_norm", "step"}."""
         with self.lock:
             self.model.train()
-            lr = self.train_cfg.lr * lr_factor(self.train_cfg, self.step_count, self.progress)
-            for g in self.optimizer.param_groups:
-                g["lr"] = lr
-            with self._autocast():
-                out = self.train_module(batch["x"])
-            loss = self.loss(out, batch)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite loss at step {self.step_count}")
+            lr = self._set_lr()
             self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            gn = self.post_backward()
-            self.optimizer.step()
-            self.step_count += 1
-            self.last_loss = float(loss.detach())
-            return {"loss": self.last_loss, "lr": lr, "grad_norm": gn, "step": self.step_count}
+            return self._apply_step(self._backward(self.train_module, batch), lr)
+
+    def _set_lr(self) -> float:
+        """The schedule's learning rate for this step, set on every parameter group."""
+        lr = self.train_cfg.lr * lr_factor(self.train_cfg, self.step_count, self.progress)
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+        return lr
+
+    def _backward(self, module: torch.nn.Module, batch: dict) -> float:
+        """Forward (under autocast, which is per thread), loss and backward of one batch through `module`,
+        accumulating into its gradients; the loss. FloatingPointError on a non-finite loss."""
+        with self._autocast():
+            out = module(batch["x"])
+        loss = self.loss(out, batch)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite loss at step {self.step_count}")
+        loss.backward()
+        return float(loss.detach())
+
+    def _apply_step(self, loss: float, lr: float) -> dict:
+        """Clipping, the optimizer step and the step's bookkeeping once the model holds this step's gradients."""
+        gn = self.post_backward()
+        self.optimizer.step()
+        self.step_count += 1
+        self.last_loss = float(loss)
+        return {"loss": self.last_loss, "lr": lr, "grad_norm": gn, "step": self.step_count}
 
     def step_lanes(self, batches: list[dict]) -> dict:
         """One optimisation step on several batches at once, each forward/backward on its own thread and its
@@ -438,9 +452,7 @@ class Trainer:
             return self.step(batches[0])
         with self.lock:
             self.model.train()
-            lr = self.train_cfg.lr * lr_factor(self.train_cfg, self.step_count, self.progress)
-            for g in self.optimizer.param_groups:
-                g["lr"] = lr
+            lr = self._set_lr()
             while len(self._lanes) < len(batches) - 1:
                 self._lanes.append(copy.deepcopy(self.model))
             replicas = [self.model, *self._lanes[: len(batches) - 1]]
@@ -458,13 +470,7 @@ class Trainer:
                     m = replicas[i]
                     m.train()
                     m.zero_grad(set_to_none=True)
-                    with self._autocast():  # autocast is per thread: entered on each lane's own
-                        out = (self.train_module if i == 0 else m)(batches[i]["x"])
-                    loss = self.loss(out, batches[i])
-                    if not torch.isfinite(loss):
-                        raise FloatingPointError(f"non-finite loss at step {self.step_count}")
-                    loss.backward()
-                    losses[i] = float(loss.detach())
+                    losses[i] = self._backward(self.train_module if i == 0 else m, batches[i])
                 except Exception as e:  # re-raised on the calling thread
                     errors.append(e)
 
@@ -483,11 +489,7 @@ class Trainer:
                     for q in params[1:]:
                         params[0].grad.add_(q.grad)
                     params[0].grad.div_(len(replicas))
-            gn = self.post_backward()
-            self.optimizer.step()
-            self.step_count += 1
-            self.last_loss = float(np.mean(losses))
-            return {"loss": self.last_loss, "lr": lr, "grad_norm": gn, "step": self.step_count}
+            return self._apply_step(float(np.mean(losses)), lr)
 
     def post_backward(self) -> float:
         """Gradient clipping (DDP overrides nothing here: gradients are already averaged by then)."""
