@@ -98,7 +98,7 @@ def _coverage(d2: np.ndarray, mask: np.ndarray, s: float) -> float | None:
 
 
 REPORT_S = (1.0, 2.0, 3.0)  # coverage is reported at these Mahalanobis radii
-MIN_CLASS = 20  # keypoints a visibility class needs for its coverage to count in the worst-class figure
+MIN_CLASS = 20  # keypoints a visibility class needs for its coverage to count in class_coverage_error
 
 
 def constant_d2(err: np.ndarray, inframe: np.ndarray) -> np.ndarray:
@@ -121,9 +121,8 @@ def class_coverage_error(d2: np.ndarray, vis: np.ndarray, radii=(1.0, 2.0)) -> f
     far too narrow for occluded keypoints)."""
     devs = []
     for code in (3, 1, 2):
-        m = (vis == code) & np.isfinite(d2)
-        if m.sum() >= MIN_CLASS:
-            devs += [abs(float((d2[m] <= s * s).mean()) - (1.0 - float(np.exp(-0.5 * s * s)))) for s in radii]
+        if ((vis == code) & np.isfinite(d2)).sum() >= MIN_CLASS:
+            devs += [abs(_coverage(d2, vis == code, s) - (1.0 - float(np.exp(-0.5 * s * s)))) for s in radii]
     return float(np.mean(devs)) if devs else None
 
 

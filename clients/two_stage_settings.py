@@ -69,12 +69,6 @@ def significantly_better(alt_ok: np.ndarray, base_ok: np.ndarray) -> bool:
     return b - c >= max(2.0, 2.0 * np.sqrt(b + c))
 
 
-def pck5_and_add(records: list[dict], vertices: np.ndarray, diameter: float) -> tuple[float, float]:
-    """(PCK@5px over visible keypoints, ADD < 0.1 d recall) of records; misses count."""
-    pck, ok = pck5_and_poses(records, vertices, diameter)
-    return pck, (float(np.mean(ok)) if len(ok) else 0.0)
-
-
 def pck5_and_poses(records: list[dict], vertices: np.ndarray, diameter: float) -> tuple[float, np.ndarray]:
     """(PCK@5px over visible keypoints, whether each record's pose has ADD < 0.1 d); misses count."""
     from keyloc.score.pose_error import add
@@ -189,8 +183,7 @@ def confidence_from_records(
 
 def choose_and_calibrate(predict: Callable, t: int, vertices: np.ndarray, diameter: float, log) -> dict:
     """{"decoder", "refine", "validation" ({"dark", "dark+refine", ...: {"pck5", "add"}}), "calibration"} (module
-    doc); the calibration
-    holds "pose_confidence" when it could be fitted."""
+    doc); the calibration holds "pose_confidence" when it could be fitted."""
     runs = {
         (d, r): pck5_and_poses(predict(d, r, 1), vertices, diameter) for d in DECODERS for r in (False, True)
     }
