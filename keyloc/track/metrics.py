@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from keyloc.convert.refine import so3_log
-from keyloc.score.pose_error import add
+from keyloc.score.pose_error import add, re, te
 from keyloc.track import filter as F
 
 CSV_COLUMNS = (
@@ -32,11 +32,6 @@ def _rv(R) -> list[float]:
     return [float(v) for v in so3_log(np.asarray(R, np.float64))]
 
 
-def re_deg(R_e: np.ndarray, R_g: np.ndarray) -> float:
-    """The rotation error angle in degrees, ‖log(R_e·R_gᵀ)‖."""
-    return float(np.degrees(np.linalg.norm(so3_log(R_e @ R_g.T))))
-
-
 def frame_errors(R, t, cov6, gt: tuple[np.ndarray, np.ndarray] | None, pts: np.ndarray) -> dict:
     """{"add_m", "re_deg", "te_m", "nees"} of one pose against gt (None values where either is missing)."""
     if gt is None or R is None:
@@ -47,8 +42,8 @@ def frame_errors(R, t, cov6, gt: tuple[np.ndarray, np.ndarray] | None, pts: np.n
         n = F.nees(Rg, tg, np.asarray(R), np.asarray(t), np.asarray(cov6))
     return {
         "add_m": add(np.asarray(R), np.asarray(t), Rg, tg, pts),
-        "re_deg": re_deg(np.asarray(R), Rg),
-        "te_m": float(np.linalg.norm(np.asarray(t) - tg)),
+        "re_deg": re(np.asarray(R), Rg),
+        "te_m": te(np.asarray(t), tg),
         "nees": n,
     }
 
